@@ -1,0 +1,23 @@
+# The two commands of the README: `make install`, then `make test`.
+PYTHON ?= python3
+VENV   ?= .venv
+BIN    := $(VENV)/bin
+
+.PHONY: install test bench demo clean
+
+install: $(BIN)/iavca
+
+$(BIN)/iavca: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	touch $@
+
+test: install
+	$(BIN)/python -m pytest -q
+
+bench: install
+	$(BIN)/python bench/bench_io.py
+
+clean:
+	rm -rf $(VENV) build *.egg-info
