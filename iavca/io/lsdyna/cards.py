@@ -21,7 +21,6 @@ import numpy as np
 
 from ...errors import DeckError
 
-_POW10 = 10 ** np.arange(19, dtype=np.int64)
 _EXPECTED = {"i": "an integer", "f": "a real number", "a": "text"}
 
 
@@ -104,30 +103,20 @@ def _parse_free(line: str, fields: Sequence[Field], ctx: CardContext, row: int) 
 
 
 def _int_matrix(chars: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Parse an (n, w) uint8 matrix of right- or left-justified integers.
+    """Parse an (n, w) uint8 matrix of integer fields (blank = 0).
 
-    Returns (values (n,) int64, ok (n,) bool). A blank field is 0. Valid: optional spaces,
-    an optional sign, one run of digits, optional spaces.
+    Returns (values (n,) int64, ok (n,) bool). The text is parsed by numpy's C parser for
+    reals, which is exact for integers below 2**53; a field is valid when it is finite and
+    integral and has no decimal point or exponent.
     """
-    n, w = chars.shape
-    digit = (chars >= 48) & (chars <= 57)
-    space = chars == 32
-    sign = (chars == 45) | (chars == 43)
-    nonspace = ~space
-    has = nonspace.any(axis=1)
-    first = np.argmax(nonspace, axis=1)
-    last = w - 1 - np.argmax(nonspace[:, ::-1], axis=1)
-    rows = np.arange(n)
-    lead_sign = sign[rows, first] & has
-    start = first + lead_sign
-    ndig = digit.sum(axis=1)
-    ok = ~has | ((ndig == last - start + 1) & (ndig > 0) & (ndig <= 18))
-    power = last[:, None] - np.arange(w)[None, :]
-    weights = _POW10[np.clip(power, 0, 18)]
-    values = np.where(digit, (chars.astype(np.int64) - 48) * weights, 0).sum(axis=1)
-    negative = lead_sign & (chars[rows, first] == 45)
-    values = np.where(negative, -values, values)
-    return values, ok
+    try:
+        values = _float_matrix(chars)
+    except ValueError:
+        return np.zeros(chars.shape[0], np.int64), np.zeros(chars.shape[0], bool)
+    ok = np.isfinite(values) & (np.abs(values) < 2.0**53)
+    ok &= ~((chars == 46) | (chars == 101) | (chars == 69)).any(axis=1)  # '.', 'e', 'E'
+    values = np.where(ok, values, 0.0)
+    return values.astype(np.int64), ok
 
 
 def _float_matrix(chars: np.ndarray) -> np.ndarray:
@@ -137,6 +126,19 @@ def _float_matrix(chars: np.ndarray) -> np.ndarray:
     chars[blank, -1] = 48
     as_bytes = np.ascontiguousarray(chars).view(f"S{chars.shape[1]}").ravel()
     return as_bytes.astype(np.float64)
+
+
+def _char_matrix(lines: Sequence[str], joined: str, rows: np.ndarray, width: int) -> np.ndarray:
+    """(len(rows), width) uint8 matrix of the given lines, cut or padded with blanks to ``width``."""
+    length = len(lines[0])
+    if rows.size == len(lines) and length >= width and len(joined) == len(lines) * (length + 1) - 1:
+        # Same total as if every line had one length; it is so exactly when every row of the
+        # reshaped text ends in the newline. Then no Python loop over the lines is needed.
+        buf = np.frombuffer((joined + "\n").encode("ascii"), np.uint8).reshape(len(lines), length + 1)
+        if np.all(buf[:, length] == 10):
+            return buf[:, :width]
+    text = "".join(lines[i][:width].ljust(width) for i in rows.tolist())
+    return np.frombuffer(text.encode("ascii"), np.uint8).reshape(rows.size, width)
 
 
 def parse_cards(lines: Sequence[str], fields: Sequence[Field], ctx: CardContext) -> dict[str, np.ndarray | list]:
@@ -150,24 +152,20 @@ def parse_cards(lines: Sequence[str], fields: Sequence[Field], ctx: CardContext)
         out[f.name] = np.zeros(n, np.int64) if f.kind == "i" else (np.zeros(n) if f.kind == "f" else [""] * n)
     if n == 0:
         return out
-    free = [i for i, line in enumerate(lines) if "," in line]
+    joined = "\n".join(lines)
+    free = [i for i, line in enumerate(lines) if "," in line] if "," in joined else []
     fixed = np.ones(n, bool)
     fixed[free] = False
     fixed_rows = np.flatnonzero(fixed)
     cols = _columns(fields)
     if fixed_rows.size:
-        width = cols[-1][1]
-        try:
-            text = "".join(lines[i][:width].ljust(width) for i in fixed_rows).encode("ascii")
-        except UnicodeEncodeError:
-            text = None
-        if text is None:
+        if not joined.isascii():
             bad = next(i for i in fixed_rows if not lines[i].isascii())
             raise DeckError(
                 "non-ASCII character in a numeric card",
                 path=ctx.path, line=ctx.linenos[bad], field=ctx.keyword, actual=lines[bad].strip(),
             )
-        matrix = np.frombuffer(text, np.uint8).reshape(len(fixed_rows), width)
+        matrix = _char_matrix(lines, joined, fixed_rows, cols[-1][1])
         for f, (a, b) in zip(fields, cols):
             chars = matrix[:, a:b]
             if f.kind == "i":

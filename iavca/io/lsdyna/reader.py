@@ -11,6 +11,7 @@ keyword is kept verbatim in :attr:`FEModel.keywords` and written back unchanged.
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -38,17 +39,21 @@ class _Block:
     first_body_line: int
     long: bool = False  # set once the file's *KEYWORD options are known
 
-    def cards(self, *, keep_blank: bool = False) -> tuple[list[str], list[int]]:
+    def cards(self, *, keep_blank: bool = False) -> tuple[list[str], Sequence[int]]:
         """Data cards (comments dropped; blank lines dropped unless ``keep_blank``) and their line numbers."""
-        lines, numbers = [], []
-        for k, text in enumerate(self.body):
-            if text.startswith("$") or (not keep_blank and not text.strip()):
-                continue
-            lines.append(text)
-            numbers.append(self.first_body_line + k)
-        return lines, numbers
+        body = self.body
+        if keep_blank:
+            skip = [k for k, text in enumerate(body) if text[:1] == "$"]
+        else:
+            skip = [k for k, text in enumerate(body) if not text or text[0] == "$" or text.isspace()]
+        if not skip:
+            return body, range(self.first_body_line, self.first_body_line + len(body))
+        keep = np.ones(len(body), bool)
+        keep[skip] = False
+        rows = np.flatnonzero(keep)
+        return [body[k] for k in rows.tolist()], (rows + self.first_body_line).tolist()
 
-    def context(self, linenos: list[int]) -> CardContext:
+    def context(self, linenos: Sequence[int]) -> CardContext:
         return CardContext(self.path, self.keyword, linenos)
 
     def error(self, message: str, line: int | None = None, **facts: str) -> DeckError:
@@ -252,6 +257,7 @@ def _elements(block: _Block, out: _Collected) -> None:
 
 def _parts(block: _Block, out: _Collected) -> None:
     cards, numbers = block.cards(keep_blank=True)
+    cards, numbers = list(cards), list(numbers)
     while cards and not cards[-1].strip():  # trailing blank lines
         cards.pop()
         numbers.pop()
