@@ -70,6 +70,8 @@ def parse_value(text: str, f: Field, ctx: CardContext, row: int, cols: tuple[int
     if not s:
         return 0 if f.kind == "i" else 0.0
     try:
+        if not s.isascii():  # Python would accept non-ASCII digits; LS-DYNA does not
+            raise ValueError(s)
         if f.kind == "i":
             return int(s)
         value = float(s)
@@ -159,8 +161,8 @@ def parse_cards(lines: Sequence[str], fields: Sequence[Field], ctx: CardContext)
     fixed_rows = np.flatnonzero(fixed)
     cols = _columns(fields)
     if fixed_rows.size:
-        if not joined.isascii():
-            bad = next(i for i in fixed_rows if not lines[i].isascii())
+        bad = None if joined.isascii() else next((i for i in fixed_rows.tolist() if not lines[i].isascii()), None)
+        if bad is not None:
             raise DeckError(
                 "non-ASCII character in a numeric card",
                 path=ctx.path, line=ctx.linenos[bad], field=ctx.keyword, actual=lines[bad].strip(),

@@ -297,9 +297,9 @@ def _node_set(block: _Block, out: _Collected, *, titled: bool) -> None:
 
 # ---------------------------------------------------------------------------- model
 def _assemble(c: _Collected, path: Path) -> FEModel:
-    if not c.node_ids:
+    if not sum(len(ids) for ids in c.node_ids):
         raise DeckError("no *NODE cards found", path=path, field="*NODE", expected="at least one node")
-    if not c.elem_ids:
+    if not sum(len(ids) for ids in c.elem_ids):
         raise DeckError("no *ELEMENT_SOLID tetrahedra found", path=path, field="*ELEMENT_SOLID", expected="at least one element")
     node_ids = np.concatenate(c.node_ids)
     xyz = np.concatenate(c.xyz)

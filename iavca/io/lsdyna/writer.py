@@ -83,7 +83,7 @@ def _suffix(long: bool, *id_arrays: np.ndarray, width: int = 8) -> tuple[str, bo
 
 
 def _parts(fh: TextIO, model: FEModel, long: bool) -> None:
-    labels = model.label_ids.tolist()
+    labels = sorted(set(model.label_ids.tolist()) | set(model.label_names) | set(model.parts))  # keep unused names too
     parts = [model.parts.get(label) or Part(label, model.label_name(label)) for label in labels]
     suffix, need = _suffix(long, np.asarray(labels, np.int64), width=10)
     w = 20 if need else 10
