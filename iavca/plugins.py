@@ -47,7 +47,7 @@ def create_plugin_manager(*, entry_points: bool = True, plugins: Iterable[object
     pm.add_hookspecs(hookspecs)
     pm.register(builtin, name="iavca.io.builtin")
     for plugin in plugins:
-        pm.register(plugin)
+        pm.register(plugin, name=getattr(plugin, "__name__", None))
     if entry_points:
         for ep in metadata.entry_points(group=ENTRY_POINT_GROUP):
             source = _describe(ep)
@@ -105,7 +105,7 @@ def collect(pm: PluginManager, hook: str, kind: str, **kwargs: Any) -> Registry:
     """
     entries: dict[str, Registered] = {}
     caller = getattr(pm.hook, hook)
-    for impl in reversed(caller.get_hookimpls()):  # registration order
+    for impl in caller.get_hookimpls():  # registration order
         source = pm.source_of(impl.plugin)
         try:
             records = list(impl.function(**{a: kwargs[a] for a in impl.argnames if a in kwargs}) or ())

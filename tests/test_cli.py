@@ -1,0 +1,48 @@
+import json
+import subprocess
+import sys
+
+import iavca
+from iavca.cli import main
+
+from conftest import make_model
+
+
+def test_version_and_help_through_the_console_script():
+    out = subprocess.run([sys.executable, "-m", "iavca.cli", "--version"], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == f"iavca {iavca.__version__}"
+    out = subprocess.run([sys.executable, "-m", "iavca.cli", "--help"], capture_output=True, text=True, check=True)
+    for command in ("plugins", "quality", "convert"):
+        assert command in out.stdout
+
+
+def test_quality_table_and_json(tmp_path, capsys):
+    path = tmp_path / "m.k"
+    iavca.write_model(make_model(3), path)
+    assert main(["quality", str(path)]) == 0
+    table = capsys.readouterr().out
+    assert "inverted" in table and "skin" in table
+    assert main(["quality", str(path), "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["n_elements"] == 162 and data["n_inverted"] == 0
+
+
+def test_quality_strict_exit_status(tmp_path, capsys):
+    model = make_model(2)
+    xyz = model.nodes_mm.copy()
+    xyz[model.tets[0, 0]] = 2 * xyz[model.tets[0, 1:]].mean(axis=0) - xyz[model.tets[0, 0]]
+    iavca.write_model(model.with_nodes(xyz), tmp_path / "bad.npz")
+    assert main(["quality", str(tmp_path / "bad.npz"), "--strict"]) == 3
+
+
+def test_convert_and_errors(tmp_path, capsys):
+    src = tmp_path / "m.npz"
+    iavca.write_model(make_model(2), src)
+    assert main(["convert", str(src), str(tmp_path / "out" / "m.k"), "--split"]) == 0
+    assert (tmp_path / "out" / "Nodes.k").exists()
+    capsys.readouterr()
+    assert main(["convert", str(src), str(src)]) == 1
+    assert "is the file this model was read from" in capsys.readouterr().err
+    assert main(["quality", str(tmp_path / "missing.k")]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("iavca: error: ") and "no such file" in err and err.count("\n") == 1
