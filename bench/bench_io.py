@@ -75,14 +75,14 @@ def main() -> None:
             t_write, written = timed(iavca.write_model, model, path, overwrite=True, **options)
             size = sum(p.stat().st_size for p in written)
             t_read, back = timed(iavca.read_model, path, repeat=3 if name == "native" else 1)
-            same = np.array_equal(back.tets, model.tets) and np.abs(back.nodes_mm - model.nodes_mm).max() < 1e-9
-            rows.append((name, t_write, t_read, size / 2**20, same))
+            same = np.array_equal(back.tets, model.tets) and np.array_equal(back.labels, model.labels)
+            rows.append((name, t_write, t_read, size / 2**20, same, float(np.abs(back.nodes_mm - model.nodes_mm).max())))
     finally:
         if args.keep is None:
             shutil.rmtree(out, ignore_errors=True)
-    print(f"\n{'format':<14}{'write s':>9}{'read s':>9}{'MiB':>8}  round trip")
-    for name, tw, tr, mib, same in rows:
-        print(f"{name:<14}{tw:>9.2f}{tr:>9.3f}{mib:>8.1f}  {'exact' if same else 'DIFFERS'}")
+    print(f"\n{'format':<14}{'write s':>9}{'read s':>9}{'MiB':>8}  topology  max |dx| mm")
+    for name, tw, tr, mib, same, dx in rows:
+        print(f"{name:<14}{tw:>9.2f}{tr:>9.3f}{mib:>8.1f}  {'same' if same else 'DIFFERS':<8}  {dx:.1e}")
 
     xyz, tets = model.nodes_mm, model.tets
     metrics = [
