@@ -7,10 +7,11 @@ BIN    := $(VENV)/bin
 
 install: $(BIN)/iavca
 
-$(BIN)/iavca: pyproject.toml
+$(BIN)/iavca: pyproject.toml docs/examples/iavca-example-deformer/pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	$(BIN)/python -m pip install --quiet -e docs/examples/iavca-example-deformer
 	touch $@
 
 test: install

@@ -20,7 +20,7 @@ log = logging.getLogger("iavca")
 
 
 def _cmd_plugins(args: argparse.Namespace) -> int:
-    from .plugins import create_plugin_manager, formats
+    from .plugins import create_plugin_manager, deformers, formats
 
     pm = create_plugin_manager()
     registry = formats(pm)
@@ -30,6 +30,9 @@ def _cmd_plugins(args: argparse.Namespace) -> int:
         spec = entry.spec
         modes = ("r" if spec.read else "-") + ("w" if spec.write else "-")
         print(f"  {name:<10} {modes}  {' '.join(spec.extensions):<22} {spec.summary}  [{entry.source}]")
+    print("deformers:")
+    for name, entry in sorted(deformers(pm).entries.items()):
+        print(f"  {name:<10} {entry.spec.summary}  [{entry.source}]")
     return 0
 
 

@@ -66,3 +66,30 @@ def iavca_formats() -> Sequence[FormatSpec]:
 
     :returns: a sequence of :class:`FormatSpec`; names must be unique across all plugins.
     """
+
+
+@dataclass(frozen=True)
+class DeformerSpec:
+    """A mesh deformation method.
+
+    :param name: unique name, used as ``--deformer`` on the CLI and in
+        :func:`iavca.plugins.create_deformer`.
+    :param factory: ``factory(**hyperparameters) -> Deformer``; usually the class. The
+        object it returns follows :class:`iavca.deform.Deformer`: hyperparameters in the
+        constructor only, ``fit(rest_model, segmentation, rig) -> self`` once per avatar,
+        ``deform(segment_transforms) -> (N, 3) float64 node positions in mm`` per frame.
+    :param summary: one line for ``iavca plugins``.
+    """
+
+    name: str
+    factory: Callable[..., object]
+    summary: str
+
+
+@hookspec
+def iavca_deformers() -> Sequence[DeformerSpec]:
+    """Return the deformers this plugin provides.
+
+    :returns: a sequence of :class:`DeformerSpec`; names must be unique across all plugins.
+        Run :func:`iavca.testing.check_deformer` on each factory in the plugin's tests.
+    """

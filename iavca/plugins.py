@@ -18,7 +18,7 @@ import pluggy
 
 from . import hookspecs
 from .errors import PluginError, UnknownNameError
-from .hookspecs import FormatSpec
+from .hookspecs import DeformerSpec, FormatSpec
 
 log = logging.getLogger(__name__)
 
@@ -126,3 +126,13 @@ def collect(pm: PluginManager, hook: str, kind: str, **kwargs: Any) -> Registry:
 def formats(pm: PluginManager | None = None) -> Registry[FormatSpec]:
     """Every registered model file format."""
     return collect(pm or create_plugin_manager(), "iavca_formats", "format")
+
+
+def deformers(pm: PluginManager | None = None) -> Registry[DeformerSpec]:
+    """Every registered deformer."""
+    return collect(pm or create_plugin_manager(), "iavca_deformers", "deformer")
+
+
+def create_deformer(name: str, pm: PluginManager | None = None, **hyperparameters: Any):
+    """A new, unfitted deformer ``name`` with the given hyperparameters."""
+    return deformers(pm).get(name).factory(**hyperparameters)

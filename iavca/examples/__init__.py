@@ -1,0 +1,1 @@
+"""Small, fully defined test cases built in code (no files, no randomness)."""
