@@ -11,6 +11,8 @@ Both take ``points`` (N, 3) mm, ``segments`` (N, K) indices into the transforms,
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -66,3 +68,72 @@ def dqs(points: np.ndarray, segments: np.ndarray, weights: np.ndarray, transform
     rotated = p + 2.0 * np.cross(v0, np.cross(v0, p) + w0 * p)
     translation = 2.0 * (w0 * ve - we * v0 + np.cross(v0, ve))
     return rotated + translation
+
+
+#: The blending functions a :class:`SkinningPlan` can use.
+BLENDS = {"lbs": lbs, "dqs": dqs}
+
+
+@dataclass(frozen=True, eq=False)
+class _Group:
+    index: np.ndarray  # (k,) point indices
+    first: int  # segment of weight 1 - w
+    second: int  # segment of weight w (== first for rigid points)
+    w: np.ndarray  # (k, 1) weight of ``second``
+    points: np.ndarray  # (k, 3) rest positions
+
+
+@dataclass(frozen=True, eq=False)
+class SkinningPlan:
+    """Points grouped by their pair of segments, so that a frame costs two small matrix
+    products per group instead of a gather of one matrix per point.
+
+    Build it once (``fit``) from rest ``points`` (N, 3), ``segments`` (N, 2) and ``weights``
+    (N, 2); :meth:`apply` then moves the points for each frame. Rigid points (first weight 1)
+    move by their segment's transform exactly.
+    """
+
+    n: int
+    groups: tuple[_Group, ...]
+
+    @classmethod
+    def build(cls, points: np.ndarray, segments: np.ndarray, weights: np.ndarray, *, rows: np.ndarray | None = None, n_rows: int | None = None) -> SkinningPlan:
+        """``rows`` (N,): where each point goes in the (``n_rows``, 3) output of :meth:`apply`
+        (default: row i for point i)."""
+        points = np.asarray(points, dtype=np.float64)
+        rows = np.arange(len(points)) if rows is None else np.asarray(rows)
+        rigid = weights[:, 0] == 1.0
+        second = np.where(rigid, segments[:, 0], segments[:, 1])
+        keys = np.column_stack([segments[:, 0], second])
+        pairs, inverse = np.unique(keys, axis=0, return_inverse=True)
+        order = np.argsort(inverse.ravel(), kind="stable")
+        bounds = np.searchsorted(inverse.ravel()[order], np.arange(len(pairs) + 1))
+        groups = []
+        for k, (a, b) in enumerate(pairs.tolist()):
+            idx = order[bounds[k] : bounds[k + 1]]
+            w = np.where(rigid[idx], 0.0, weights[idx, 1])[:, None]
+            groups.append(_Group(rows[idx], int(a), int(b), w, points[idx].copy()))
+        return cls(len(points) if n_rows is None else n_rows, tuple(groups))
+
+    def apply(self, transforms: SegmentTransforms, method: str = "lbs", out: np.ndarray | None = None) -> np.ndarray:
+        """Skinned positions for this frame's ``transforms``, written into the plan's rows of
+        ``out`` (a new (n_rows, 3) array if not given; other rows are left as they are)."""
+        rot, trans = transforms.rotations, transforms.translations_mm
+        out = np.empty((self.n, 3)) if out is None else out
+        for g in self.groups:
+            first = g.points @ rot[g.first].T + trans[g.first]
+            if g.first == g.second:
+                out[g.index] = first
+            elif method == "lbs":
+                second = g.points @ rot[g.second].T + trans[g.second]
+                out[g.index] = first + g.w * (second - first)
+            else:
+                k = len(g.index)
+                pair = np.broadcast_to(np.array([g.first, g.second]), (k, 2))
+                out[g.index] = BLENDS[method](g.points, pair, np.hstack([1.0 - g.w, g.w]), transforms)
+        return out
+
+
+def skin(points: np.ndarray, segments: np.ndarray, weights: np.ndarray, transforms: SegmentTransforms, method: str = "lbs") -> np.ndarray:
+    """One-off skinning of ``points`` (see :class:`SkinningPlan` for repeated frames)."""
+    return SkinningPlan.build(points, segments, weights).apply(transforms, method)

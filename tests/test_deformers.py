@@ -134,19 +134,22 @@ def test_tps_diagnoses_bad_landmarks():
         ThinPlateSpline(np.vstack([pts, pts[:1]]))
 
 
-def test_hybrid_region_equals_rbf_interpolator_on_its_landmarks(bar):
-    d = create_deformer("lbs+rbf").fit(bar.model, bar.segmentation, bar.rig)
+@pytest.mark.parametrize("params", [{}, {"skinning": "dqs"}, {"smoothing": 2.0}])
+def test_hybrid_region_equals_rbf_interpolator_on_its_landmarks(bar, params):
+    d = create_deformer("lbs+rbf", **params).fit(bar.model, bar.segmentation, bar.rig)
     tr = figure9.bend(70)
     out = d.deform(tr)
     (region,) = d.regions_
     xyz = bar.model.nodes_mm
-    ref = RBFInterpolator(xyz[region.landmarks], out[region.landmarks], kernel="thin_plate_spline", degree=1)(xyz[region.unknown])
+    ref = RBFInterpolator(xyz[region.landmarks], out[region.landmarks], kernel="thin_plate_spline", degree=1,
+                          smoothing=params.get("smoothing", 0.0))(xyz[region.unknown])
     assert np.abs(out[region.unknown] - ref).max() <= 1e-8 * np.abs(ref).max()
 
 
 def test_factorization_is_reused_for_every_frame(bar, monkeypatch):
-    d = create_deformer("lbs+rbf").fit(bar.model, bar.segmentation, bar.rig)
+    d = create_deformer("lbs+rbf", skinning="dqs").fit(bar.model, bar.segmentation, bar.rig)
     blocks = [r.block for r in d.regions_]
+    assert all(b is not None for b in blocks)
 
     def refuse(*args, **kwargs):
         raise AssertionError("factorized during deform")

@@ -5,7 +5,15 @@ positions from a TPS (the report's Eq. 1-3) fitted on *landmarks*: known nodes a
 (bone nodes, moved rigidly; skin or rigid soft-tissue nodes, moved by skinning). Everything
 that depends on the rest pose only is computed in ``fit``: the landmark sets, the LU
 factorization of each region's system and the kernel block ``[A' B']`` of its unknown nodes.
-A frame then costs one skinning pass, one back-substitution and one matrix product per region.
+
+With linear blend skinning the landmark displacements are linear in the segments' motions:
+``d_L = sum_j w_j * ([X_L 1] @ P_j)`` with ``P_j = [(R_j - I)^T; t_j^T]`` (4 x 3). Since the
+TPS is linear in its data, the interpolated displacements are ``sum_j G_j @ P_j`` with the
+(u, 4) *gains* ``G_j = [A' B'] M^-1 [w_j [X_L 1]; 0]``, computed once in ``fit``. A frame then
+costs one skinning pass and a few (u, 4) x (4, 3) products per region, exactly (to rounding)
+the same TPS as solving Eq. 2 and evaluating Eq. 3 every frame. With ``skinning="dqs"`` the
+displacements are not linear in the motions, and each frame solves Eq. 2 (one back-substitution
+with the stored factorization) and applies the stored kernel block instead.
 """
 
 from __future__ import annotations
@@ -18,22 +26,30 @@ from scipy.spatial import cKDTree
 
 from iavca.deform import DeformerBase, DeformerError
 from iavca.rbf import ThinPlateSpline
-from iavca.skinning import dqs, lbs
+from iavca.skinning import BLENDS, SkinningPlan
 
 log = logging.getLogger(__name__)
 
-_SKINNING = {"lbs": lbs, "dqs": dqs}
-
-
 @dataclass(frozen=True, eq=False)
 class RegionSpline:
-    """The fitted state of one region: node indices and the factorized spline."""
+    """The fitted state of one region: node indices, the factorized spline, and either the
+    gains per segment (linear skinning) or the kernel block (DQS skinning)."""
 
     name: str
     unknown: np.ndarray  # (u,) node indices interpolated
     landmarks: np.ndarray  # (n,) node indices of the known nodes used as centres
     spline: ThinPlateSpline
-    block: np.ndarray  # (u, n + 4) kernel block of the unknown nodes
+    segments: np.ndarray  # (s,) segments moving the landmarks (linear case)
+    gains: np.ndarray | None  # (s, u, 4): displacement of the unknown nodes per unit P_j
+    block: np.ndarray | None  # (u, n + 4) kernel block (non-linear case)
+
+
+def affine_parts(transforms) -> np.ndarray:
+    """(S, 4, 3) ``P_j = [(R_j - I)^T; t_j^T]``, so that ``[x 1] @ P_j`` is x's displacement."""
+    p = np.empty((len(transforms), 4, 3))
+    p[:, :3, :] = np.transpose(transforms.rotations, (0, 2, 1)) - np.eye(3)
+    p[:, 3, :] = transforms.translations_mm
+    return p
 
 
 def voxel_subsample(points: np.ndarray, limit: int) -> np.ndarray:
@@ -66,8 +82,8 @@ class RegionalTPS(DeformerBase):
     """
 
     def __init__(self, *, smoothing: float = 0.0, margin_mm: float = 40.0, max_landmarks: int = 2000, skinning: str = "lbs") -> None:
-        if skinning not in _SKINNING:
-            raise DeformerError(f"`skinning` must be one of {', '.join(_SKINNING)}, got {skinning!r}")
+        if skinning not in BLENDS:
+            raise DeformerError(f"`skinning` must be one of {', '.join(BLENDS)}, got {skinning!r}")
         if max_landmarks < 4:
             raise DeformerError(f"`max_landmarks` must be at least 4, got {max_landmarks}")
         self.smoothing = smoothing
@@ -84,6 +100,8 @@ class RegionalTPS(DeformerBase):
         self.segments_, self.weights_ = segmentation.skinning_weights(xyz)
         unknown = self._unknown(rest, segmentation)
         self.known_ = np.flatnonzero(~unknown)
+        k = self.known_
+        self.plan_ = SkinningPlan.build(xyz[k], self.segments_[k], self.weights_[k], rows=k, n_rows=rest.n_nodes)
         fits = []
         for k, region in enumerate(segmentation.regions):
             u = np.flatnonzero(unknown & (segmentation.node_region == k))
@@ -91,9 +109,24 @@ class RegionalTPS(DeformerBase):
                 continue
             landmarks = self._landmarks(rest, unknown, u)
             spline = ThinPlateSpline(xyz[landmarks], self.smoothing)
-            fits.append(RegionSpline(region.name, u, landmarks, spline, spline.kernel_block(xyz[u])))
+            block = spline.kernel_block(xyz[u])
+            segs, gains = self._gains(xyz[landmarks], self.segments_[landmarks], self.weights_[landmarks], spline, block)
+            fits.append(RegionSpline(region.name, u, landmarks, spline, segs, gains, None if gains is not None else block))
             log.debug("region %s: %d unknown nodes, %d landmarks", region.name, len(u), len(landmarks))
         self.regions_ = tuple(fits)
+
+    def _gains(self, xl, segs, weights, spline, block) -> tuple[np.ndarray, np.ndarray | None]:
+        """Per segment j moving the landmarks, ``G_j = block @ M^-1 [w_j [X_L 1]; 0]`` (linear
+        skinning only; ``None`` for DQS)."""
+        if self.skinning != "lbs":
+            return np.zeros(0, np.int64), None
+        moving = np.unique(segs[weights > 0])
+        homogeneous = np.column_stack([xl, np.ones(len(xl))])
+        gains = np.empty((len(moving), block.shape[0], 4))
+        for k, j in enumerate(moving.tolist()):
+            w = np.where(segs == j, weights, 0.0).sum(axis=1)
+            gains[k] = block @ spline.coefficients(w[:, None] * homogeneous)
+        return moving, gains
 
     def _landmarks(self, rest, unknown: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Known nodes within ``margin_mm`` of the unknown nodes ``u``: all of those that share
@@ -116,12 +149,14 @@ class RegionalTPS(DeformerBase):
 
     def _deform(self, transforms) -> np.ndarray:
         xyz = self.rest_.nodes_mm
-        out = xyz.copy()
-        k = self.known_
-        out[k] = _SKINNING[self.skinning](xyz[k], self.segments_[k], self.weights_[k], transforms)
+        out = self.plan_.apply(transforms, self.skinning, out=np.empty_like(xyz))
+        parts = affine_parts(transforms)
         for r in self.regions_:
-            displacement = out[r.landmarks] - xyz[r.landmarks]
-            out[r.unknown] = xyz[r.unknown] + r.block @ r.spline.coefficients(displacement)
+            if r.gains is not None:
+                displacement = sum(g @ parts[j] for g, j in zip(r.gains, r.segments.tolist()))
+            else:
+                displacement = r.block @ r.spline.coefficients(out[r.landmarks] - xyz[r.landmarks])
+            out[r.unknown] = xyz[r.unknown] + displacement
         return out
 
 

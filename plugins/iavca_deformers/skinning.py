@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from iavca.deform import DeformerBase
-from iavca.skinning import dqs, lbs
+from iavca.skinning import SkinningPlan
 
 
 class LBS(DeformerBase):
@@ -15,21 +15,14 @@ class LBS(DeformerBase):
     transition region; nodes outside regions (and all bone nodes) follow one segment rigidly.
     """
 
-    _blend = staticmethod(lbs)
+    method = "lbs"
 
     def _fit(self, rest, segmentation, rig) -> None:
         self.segments_, self.weights_ = segmentation.skinning_weights(rest.nodes_mm)
-        blended = self.weights_[:, 1] > 0
-        self.blended_ = np.flatnonzero(blended)
-        self.rigid_ = np.flatnonzero(~blended)
+        self.plan_ = SkinningPlan.build(rest.nodes_mm, self.segments_, self.weights_)
 
     def _deform(self, transforms) -> np.ndarray:
-        xyz = self.rest_.nodes_mm
-        out = np.empty_like(xyz)
-        out[self.rigid_] = transforms.apply(self.segments_[self.rigid_, 0], xyz[self.rigid_])
-        b = self.blended_
-        out[b] = self._blend(xyz[b], self.segments_[b], self.weights_[b], transforms)
-        return out
+        return self.plan_.apply(transforms, self.method)
 
 
 class DQS(LBS):
@@ -39,4 +32,4 @@ class DQS(LBS):
     of LBS at large joint angles.
     """
 
-    _blend = staticmethod(dqs)
+    method = "dqs"

@@ -1,0 +1,87 @@
+"""Headless PNG renders of models (pyvista/VTK offscreen; EGL on Mesa works without a screen).
+
+pyvista is imported only when a picture is asked for; without it the call raises
+:class:`~iavca.errors.OptionalDependencyError` with the install hint.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import OptionalDependencyError
+from .io.atomic import atomic_outputs
+from .model import FEModel
+
+
+def _pyvista():
+    try:
+        import pyvista
+    except ImportError:  # pragma: no cover - depends on the environment
+        raise OptionalDependencyError("pyvista", "rendering PNG pictures") from None
+    pyvista.OFF_SCREEN = True
+    return pyvista
+
+
+@dataclass(frozen=True)
+class Panel:
+    """One picture in a grid: a model (optionally at other node positions), coloured per
+    element by ``groups`` (M,) int with ``colors`` group -> colour name or RGB."""
+
+    title: str
+    model: FEModel
+    groups: np.ndarray
+    colors: Mapping[int, object]
+    nodes_mm: np.ndarray | None = None
+    clip_normal: Sequence[float] | None = None  # keep the half on the negative side of this plane through the centre
+    clip_origin_mm: Sequence[float] | None = None
+    hidden: tuple[int, ...] = field(default=())  # groups left out (e.g. skin, for a cut-away)
+
+
+def _grid(pv, panel: Panel):
+    model = panel.model
+    xyz = model.nodes_mm if panel.nodes_mm is None else np.asarray(panel.nodes_mm)
+    cells = np.hstack([np.full((model.n_elements, 1), 4), model.tets]).ravel()
+    grid = pv.UnstructuredGrid(cells, np.full(model.n_elements, pv.CellType.TETRA, np.uint8), xyz)
+    grid.cell_data["group"] = np.asarray(panel.groups)
+    if panel.hidden:
+        grid = grid.extract_cells(np.flatnonzero(~np.isin(panel.groups, panel.hidden)))
+    if panel.clip_normal is not None:
+        origin = panel.clip_origin_mm if panel.clip_origin_mm is not None else xyz.mean(axis=0)
+        grid = grid.clip(normal=tuple(panel.clip_normal), origin=tuple(origin), crinkle=True)
+    return grid
+
+
+def render_panels(
+    panels: Sequence[Panel],
+    path: str | Path,
+    *,
+    columns: int = 2,
+    panel_size: tuple[int, int] = (640, 480),
+    view: str = "xy",
+    overwrite: bool = False,
+) -> Path:
+    """Render ``panels`` in a grid into the PNG ``path`` (written atomically)."""
+    pv = _pyvista()
+    rows = -(-len(panels) // columns)
+    plotter = pv.Plotter(off_screen=True, shape=(rows, columns), window_size=(panel_size[0] * columns, panel_size[1] * rows), border=False)
+    plotter.set_background("white")
+    for k, panel in enumerate(panels):
+        plotter.subplot(k // columns, k % columns)
+        grid = _grid(pv, panel)
+        for group, colour in panel.colors.items():
+            part = grid.extract_cells(np.flatnonzero(grid.cell_data["group"] == group))
+            if part.n_cells:
+                plotter.add_mesh(part, color=colour, show_edges=True, edge_color="#303030", line_width=0.5)
+        plotter.add_text(panel.title, font_size=11, color="black")
+        getattr(plotter, f"view_{view}")()
+        plotter.reset_camera()
+    plotter.link_views()
+    path = Path(path)
+    with atomic_outputs(path, overwrite=overwrite) as out:
+        plotter.screenshot(str(out.path))
+    plotter.close()
+    return path
