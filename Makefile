@@ -19,6 +19,8 @@ test: install
 
 bench: install
 	$(BIN)/python bench/bench_io.py
+	$(BIN)/python bench/bench_figure9.py
+	$(BIN)/python bench/bench_deformers.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info
