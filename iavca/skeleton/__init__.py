@@ -1,0 +1,1 @@
+"""The OpenSim side of iavca: the only package that imports ``opensim``."""
