@@ -166,12 +166,13 @@ class Skeleton:
             raise UnknownNameError(f"coordinate of {self.name}", name, self.coordinates) from None
 
     # ------------------------------------------------------------------ posing
-    def resolve(self, values: Mapping[str, float], *, degrees: bool = True, strict: bool = False) -> Resolved:
+    def resolve(self, values: Mapping[str, float], *, degrees: bool = True, strict: bool = False, warn: bool = True) -> Resolved:
         """Model values (SI) for a pose given by coordinate name.
 
         :param values: coordinate name -> value, in degrees (or SI if ``degrees`` is false) for
             rotations and metres for translations. Unnamed coordinates take their defaults.
         :param strict: raise :class:`PoseError` for out-of-range values instead of clamping.
+        :param warn: log clamped and ignored coordinates as warnings.
         :returns: every coordinate's value, with the clamped and ignored ones listed; clamping
             and ignoring are logged as warnings.
         """
@@ -201,9 +202,9 @@ class Skeleton:
                 value = min(max(value, low), high)
             out[name] = value
         self._apply_couplers(out)
-        if clamped:
+        if clamped and warn:
             log.warning("clamped to the range of motion: %s", ", ".join(f"{c.name} {c.requested:g} -> {c.applied:g}" for c in clamped))
-        if ignored:
+        if ignored and warn:
             log.warning("ignored (locked or set by a coupler): %s", ", ".join(ignored))
         return Resolved(out, tuple(clamped), tuple(ignored))
 
@@ -260,3 +261,39 @@ def _body_of(frame: osim.Frame) -> str:
     """The name of the body (or ground) a joint frame is attached to."""
     base = frame.findBaseFrame()
     return base.getName()
+
+
+def resolve_motion(skeleton: Skeleton, motion, *, strict: bool = False) -> list[Resolved]:
+    """Model values of every frame of ``motion`` (a :class:`~iavca.skeleton.motion.Motion`).
+
+    Columns that are dependent coordinates are recomputed from their couplers (files store
+    them inconsistently); coordinates missing from the file keep their defaults (one warning);
+    a file most of whose columns are not coordinates of the model is refused (it was written
+    for another model family: apply a coordinate map).
+    """
+    known = [c for c in motion.columns if c in skeleton.coordinates]
+    unknown = [c for c in motion.columns if c not in skeleton.coordinates]
+    if not known or len(unknown) > len(known):
+        raise InputError(
+            f"motion for another model: {len(unknown)} of {len(motion.columns)} columns are not coordinates of "
+            f"{skeleton.name} (e.g. {', '.join(unknown[:4])}); pass a coordinate map (--map)",
+            path=motion.source or None,
+        )
+    if unknown:
+        log.warning("%s: ignoring columns that are not coordinates of %s: %s", motion.source, skeleton.name, ", ".join(unknown))
+    missing = [n for n in skeleton.independent_coordinates if n not in motion.columns]
+    if missing:
+        log.warning("%s: %d coordinates are not in the file and keep their defaults: %s", motion.source, len(missing), ", ".join(missing))
+    columns = [motion.columns.index(c) for c in known if not skeleton.coordinates[c].dependent]
+    frames = []
+    clamped_any: dict[str, int] = {}
+    for k in range(motion.n_frames):
+        row = {motion.columns[c]: float(motion.values[k, c]) for c in columns}
+        r = skeleton.resolve(row, degrees=motion.in_degrees, strict=strict, warn=False)  # one summary below
+        for c in r.clamped:
+            clamped_any[c.name] = clamped_any.get(c.name, 0) + 1
+        frames.append(r)
+    if clamped_any:
+        log.warning("%s: clamped to the range of motion in some frames: %s", motion.source,
+                    ", ".join(f"{n} ({count} frames)" for n, count in clamped_any.items()))
+    return frames
