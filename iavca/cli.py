@@ -97,6 +97,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--long", action="store_true", help="LS-DYNA: write long (20-character) fields")
     p.add_argument("--overwrite", action="store_true", help="replace existing output files")
     p.set_defaults(func=_cmd_convert)
+
+    from .skeleton.cli import add_parser as add_skeleton
+
+    add_skeleton(sub)
     return parser
 
 

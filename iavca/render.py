@@ -85,3 +85,36 @@ def render_panels(
         plotter.screenshot(str(out.path))
     plotter.close()
     return path
+
+
+@dataclass(frozen=True)
+class SkeletonPanel:
+    """Joint centres (J, 3) and bones as pairs of joint indices, for a stick-figure picture."""
+
+    title: str
+    centres_mm: np.ndarray
+    bones: tuple[tuple[int, int], ...]
+
+
+def render_skeletons(panels: Sequence[SkeletonPanel], path: str | Path, *, columns: int = 5,
+                     panel_size: tuple[int, int] = (360, 520), overwrite: bool = False) -> Path:
+    """Stick figures (bones as tubes, joint centres as spheres), one panel each, side view."""
+    pv = _pyvista()
+    rows = -(-len(panels) // columns)
+    plotter = pv.Plotter(off_screen=True, shape=(rows, columns), window_size=(panel_size[0] * columns, panel_size[1] * rows), border=False)
+    plotter.set_background("white")
+    for k, panel in enumerate(panels):
+        plotter.subplot(k // columns, k % columns)
+        pts = np.asarray(panel.centres_mm, float)
+        lines = np.hstack([[2, a, b] for a, b in panel.bones]) if panel.bones else np.zeros(0, int)
+        poly = pv.PolyData(pts, lines=lines)
+        plotter.add_mesh(poly.tube(radius=8.0), color="#8c6d46")
+        plotter.add_mesh(pv.PolyData(pts).glyph(geom=pv.Sphere(radius=14.0), scale=False, orient=False), color="#b2182b")
+        plotter.add_text(panel.title, font_size=11, color="black")
+        plotter.view_vector((1.0, 0.0, 0.0), viewup=(0.0, 1.0, 0.0))  # from the left side: sagittal plane, y up
+        plotter.reset_camera()
+    path = Path(path)
+    with atomic_outputs(path, overwrite=overwrite) as out:
+        plotter.screenshot(str(out.path))
+    plotter.close()
+    return path

@@ -58,15 +58,20 @@ def _vec3(v) -> osim.Vec3:
 
 
 def _lumbar_shares(spec: Mapping) -> tuple[dict[str, float], list[tuple[str, str, float]]]:
-    """(share of L5/S1 per share group, couplers (dependent, independent, slope))."""
+    """(share of L5/S1 per share group, couplers (dependent, independent, slope)).
+
+    Shares are rounded to 6 decimals (what the .osim keeps), L5/S1 taking the remainder, so
+    that the levels add up to exactly the independent coordinate.
+    """
     lumbar = spec["lumbar"]
     first, couplers = {}, []
     for group in ("extension", "bending", "rotation"):
         g = lumbar[group]
         total = float(sum(g["shares"]))
-        first[group] = g["shares"][0] / total
-        for level, share in zip(lumbar["levels"][1:], g["shares"][1:]):
-            couplers.append((f"{level}_{g['suffix']}", g["independent"], share / total))
+        upper = [round(share / total, 6) for share in g["shares"][1:]]
+        first[group] = round(1.0 - sum(upper), 6)
+        for level, slope in zip(lumbar["levels"][1:], upper):
+            couplers.append((f"{level}_{g['suffix']}", g["independent"], slope))
     return first, couplers
 
 

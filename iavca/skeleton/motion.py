@@ -10,6 +10,7 @@ with a TOML map so that files of other model families apply (``skeletons/maps/``
 from __future__ import annotations
 
 import logging
+import re
 import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
@@ -90,8 +91,13 @@ def read_motion(path: str | Path) -> Motion:
         table = osim.TimeSeriesTable(str(path))
     except RuntimeError as exc:
         text = str(exc)
-        if "endheader" in text.lower():
+        if "endheader" in text.lower() or "end of header" in text.lower():
             raise InputError("missing 'endheader' line", path=path, field="header", expected="a line 'endheader' before the column labels") from None
+        order = re.search(r"Timestamp at row (\d+) with value (\S+) is greater-than/equal to timestamp at row (\d+) with value (\S+)", text)
+        if order:
+            row = int(order.group(3)) + 1
+            raise InputError(f"time does not increase at row {row}", path=path, field="time",
+                             expected=f"> {float(order.group(2)):g}", actual=f"{float(order.group(4)):g}") from None
         raise InputError(f"OpenSim cannot read the motion ({text.strip().splitlines()[0]})", path=path) from None
     labels = tuple(table.getColumnLabels())
     times = np.array(table.getIndependentColumn(), dtype=np.float64)

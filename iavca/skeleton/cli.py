@@ -1,0 +1,105 @@
+"""``iavca skeleton ...``: scale the template to an avatar, pose it, picture it."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import tomllib
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+
+log = logging.getLogger(__name__)
+
+JOINT_SET_PREFIX = "joint_centre:"
+
+
+def named_poses() -> dict[str, Path]:
+    root = resources.files("iavca.skeletons") / "poses"
+    return {p.name[:-4]: Path(str(p)) for p in root.iterdir() if p.name.endswith(".mot")}
+
+
+def joint_centres_from_file(path: Path) -> dict[str, np.ndarray]:
+    """Joint centres (mm) from a TOML/JSON table ``{name = [x, y, z]}``, or from the node sets
+    titled ``joint_centre:<name>`` of a model file (mean of the set's nodes)."""
+    if path.suffix.lower() in (".toml", ".json"):
+        try:
+            data = tomllib.loads(path.read_text()) if path.suffix.lower() == ".toml" else json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            raise InputError(f"cannot read joint centres ({exc})", path=path) from None
+        table = data.get("joint_centres", data)
+        out = {}
+        for name, xyz in table.items():
+            arr = np.asarray(xyz, float)
+            if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+                raise InputError("bad joint centre", path=path, field=name, expected="[x, y, z] in mm", actual=str(xyz))
+            out[name] = arr
+        return out
+    from ..io import read_model
+
+    model = read_model(path)
+    out = {ns.title[len(JOINT_SET_PREFIX):]: model.nodes_mm[ns.nodes].mean(axis=0) for ns in model.node_sets
+           if ns.title.startswith(JOINT_SET_PREFIX) and ns.nodes.size}
+    if not out:
+        raise InputError(f"no node sets titled '{JOINT_SET_PREFIX}<name>' (the avatar's joint-centre nodes)", path=path,
+                         field="node sets")
+    return out
+
+
+def cmd_scale(args: argparse.Namespace) -> int:
+    from .scale import scale_skeleton
+
+    centres = joint_centres_from_file(args.avatar)
+    result = scale_skeleton(centres, args.mass, args.output, template=args.osim, overwrite=args.overwrite)
+    print(result.format_table())
+    print(f"wrote {result.path} (mass {result.mass_kg:g} kg; largest joint-centre error {result.max_error_mm:.2e} mm)")
+    return 0
+
+
+def cmd_show(args: argparse.Namespace) -> int:
+    from ..posemap import FrameMap
+    from ..render import SkeletonPanel, render_skeletons
+    from .model import Skeleton, resolve_motion
+    from .motion import read_motion
+
+    skeleton = Skeleton(args.osim)
+    poses = named_poses()
+    names = args.pose or sorted(poses, key=["standing", "walking", "running", "sitting", "squatting"].index)
+    frame = FrameMap.default()
+    index = {j: k for k, j in enumerate(skeleton.joints)}
+    bones = tuple((index[p], index[c]) for c in skeleton.joints for p in skeleton.joints
+                  if skeleton.joint_parent[c] == skeleton.joint_child[p])
+    panels = []
+    for name in names:
+        if name not in poses:
+            from ..errors import UnknownNameError
+
+            raise UnknownNameError("pose", name, poses)
+        frames = resolve_motion(skeleton, read_motion(poses[name]))
+        k = len(frames) // 2
+        fk = skeleton.forward_kinematics(frames[k].values)
+        panels.append(SkeletonPanel(name if len(frames) == 1 else f"{name} (frame {k + 1}/{len(frames)})", frame.points(fk.joint_centres_m), bones))
+    render_skeletons(panels, args.output, columns=min(5, len(panels)), overwrite=True)
+    print(f"wrote {args.output}")
+    return 0
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("skeleton", help="the OpenSim template skeleton: scale, show")
+    ss = p.add_subparsers(dest="skeleton_command", metavar="SUBCOMMAND", required=True)
+    s = ss.add_parser("scale", help="scale the template to an avatar's joint centres and mass")
+    s.add_argument("avatar", type=Path, help="a model with 'joint_centre:<name>' node sets, or a TOML/JSON table of joint centres (mm)")
+    s.add_argument("-o", "--output", type=Path, required=True, help="the scaled .osim to write")
+    s.add_argument("--mass", type=float, required=True, help="body mass in kg")
+    s.add_argument("--osim", type=Path, help="the model to scale (default: the iavca template)")
+    s.add_argument("--overwrite", action="store_true")
+    s.set_defaults(func=cmd_scale)
+    s = ss.add_parser("show", help="render the skeleton in named poses (PNG)")
+    s.add_argument("--pose", action="append", help="a named pose (repeatable; default: all)")
+    s.add_argument("-o", "--output", type=Path, required=True)
+    s.add_argument("--osim", type=Path, help="the model (default: the iavca template)")
+    s.set_defaults(func=cmd_show)
