@@ -21,6 +21,7 @@ bench: install
 	$(BIN)/python bench/bench_io.py
 	$(BIN)/python bench/bench_figure9.py
 	$(BIN)/python bench/bench_deformers.py
+	$(BIN)/python bench/bench_skeleton.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info
