@@ -12,6 +12,7 @@ $(BIN)/iavca: pyproject.toml docs/examples/iavca-example-deformer/pyproject.toml
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
 	$(BIN)/python -m pip install --quiet -e docs/examples/iavca-example-deformer
+	$(BIN)/python -m pip install --quiet --no-deps anny==0.6.2
 	touch $@
 
 test: install
