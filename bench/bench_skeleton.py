@@ -1,6 +1,7 @@
 """OpenSim costs: template load, forward kinematics per frame (every coordinate set, position
-realized, every body and joint centre read), resolve per frame, pose mapping per frame, and
-scaling to a synthetic avatar.
+realized, every body and joint centre read), resolve per frame, pose mapping per frame;
+scaling to a synthetic avatar and to each preset body (joint centres from its rig), with the
+error per joint.
 
     .venv/bin/python bench/bench_skeleton.py
 """
@@ -52,6 +53,26 @@ def main() -> None:
         result = scale_skeleton(avatar, 80.0, Path(d) / "scaled.osim")
         print(f"scaling to a synthetic avatar: {time.perf_counter() - t0:.2f} s; largest joint-centre error "
               f"{max(result.errors_scaled_mm.values()):.2f} mm after ScaleSet, {result.max_error_mm:.1e} mm after registration")
+        scale_presets(Path(d))
+
+
+def scale_presets(out: Path) -> None:
+    from iavca.avatars.bodies import joint_centres, make_surface, presets
+    from iavca.avatars.makehuman import MakeHumanAssets
+    from iavca.skeleton.rest import estimate_rest_pose
+
+    assets = MakeHumanAssets()
+    results = {}
+    for name, spec in presets().items():
+        centres = joint_centres(make_surface(spec, assets), assets)
+        t0 = time.perf_counter()
+        results[name] = scale_skeleton(centres, spec.mass_kg, out / f"{name}.osim", rest_pose_deg=estimate_rest_pose(centres))
+        print(f"{name}: {spec.height_m:g} m, {spec.mass_kg:g} kg, scaled in {time.perf_counter() - t0:.2f} s")
+    names = list(results)
+    print("\njoint-centre error per preset, mm: after ScaleSet (report rule) / after registration")
+    print(f"{'joint':<15}" + "".join(f"{n:>26}" for n in names))
+    for joint in results[names[0]].errors_mm:
+        print(f"{joint:<15}" + "".join(f"{results[n].errors_scaled_mm[joint]:>14.1f} / {results[n].errors_mm[joint]:<9.1e}" for n in names))
 
 
 if __name__ == "__main__":

@@ -50,11 +50,28 @@ def joint_centres_from_file(path: Path) -> dict[str, np.ndarray]:
     return out
 
 
+def avatar_joint_centres(avatar: str) -> tuple[dict[str, np.ndarray], float | None, dict[str, float] | None]:
+    """(joint centres mm, mass kg or None, rest pose or None) of ``preset:NAME`` or a file."""
+    if avatar.startswith("preset:"):
+        from ..avatars.bodies import joint_centres, make_surface, preset
+        from ..avatars.makehuman import MakeHumanAssets
+        from .rest import estimate_rest_pose
+
+        spec = preset(avatar.split(":", 1)[1])
+        assets = MakeHumanAssets()
+        centres = joint_centres(make_surface(spec, assets), assets)
+        return centres, spec.mass_kg, estimate_rest_pose(centres)
+    return joint_centres_from_file(Path(avatar)), None, None
+
+
 def cmd_scale(args: argparse.Namespace) -> int:
     from .scale import scale_skeleton
 
-    centres = joint_centres_from_file(args.avatar)
-    result = scale_skeleton(centres, args.mass, args.output, template=args.osim, overwrite=args.overwrite)
+    centres, mass, rest = avatar_joint_centres(args.avatar)
+    mass = args.mass if args.mass is not None else mass
+    if mass is None:
+        raise InputError("the body mass is needed for this avatar", field="--mass", expected="a mass in kg")
+    result = scale_skeleton(centres, mass, args.output, template=args.osim, rest_pose_deg=rest, overwrite=args.overwrite)
     print(result.format_table())
     print(f"wrote {result.path} (mass {result.mass_kg:g} kg; largest joint-centre error {result.max_error_mm:.2e} mm)")
     return 0
@@ -92,9 +109,9 @@ def add_parser(sub) -> None:
     p = sub.add_parser("skeleton", help="the OpenSim template skeleton: scale, show")
     ss = p.add_subparsers(dest="skeleton_command", metavar="SUBCOMMAND", required=True)
     s = ss.add_parser("scale", help="scale the template to an avatar's joint centres and mass")
-    s.add_argument("avatar", type=Path, help="a model with 'joint_centre:<name>' node sets, or a TOML/JSON table of joint centres (mm)")
+    s.add_argument("avatar", help="preset:NAME, a model with 'joint_centre:<name>' node sets, or a TOML/JSON table of joint centres (mm)")
     s.add_argument("-o", "--output", type=Path, required=True, help="the scaled .osim to write")
-    s.add_argument("--mass", type=float, required=True, help="body mass in kg")
+    s.add_argument("--mass", type=float, help="body mass in kg (default: the preset's)")
     s.add_argument("--osim", type=Path, help="the model to scale (default: the iavca template)")
     s.add_argument("--overwrite", action="store_true")
     s.set_defaults(func=cmd_scale)
