@@ -19,25 +19,13 @@ import numpy as np
 
 import iavca
 from iavca import quality
-
-# The six tetrahedra of a cube around its main diagonal (Kuhn / Freudenthal split); corner
-# k of the cube is (k & 1, (k >> 1) & 1, (k >> 2) & 1).
-_KUHN = np.array([[0, 1, 3, 7], [0, 3, 2, 7], [0, 2, 6, 7], [0, 6, 4, 7], [0, 4, 5, 7], [0, 5, 1, 7]])
-
+from iavca.examples.grid import kuhn_block
 
 def synthetic_body(nx: int, ny: int, nz: int, spacing_mm: float = 9.0, seed: int = 0) -> iavca.FEModel:
     """A jittered block of Kuhn-split cubes with 40 labels in concentric shells (like tissues)."""
     rng = np.random.default_rng(seed)
-    gx, gy, gz = np.meshgrid(np.arange(nx + 1), np.arange(ny + 1), np.arange(nz + 1), indexing="ij")
-    xyz = np.column_stack([gx.ravel(), gy.ravel(), gz.ravel()]).astype(float) * spacing_mm
+    xyz, tets = kuhn_block((nx, ny, nz), spacing_mm)
     xyz += rng.uniform(-0.15, 0.15, xyz.shape) * spacing_mm
-    node = lambda i, j, k: (i * (ny + 1) + j) * (nz + 1) + k  # noqa: E731
-    ci, cj, ck = np.meshgrid(np.arange(nx), np.arange(ny), np.arange(nz), indexing="ij")
-    ci, cj, ck = ci.ravel(), cj.ravel(), ck.ravel()
-    corner = np.stack([node(ci + (c & 1), cj + ((c >> 1) & 1), ck + ((c >> 2) & 1)) for c in range(8)], axis=1)
-    tets = corner[:, _KUHN].reshape(-1, 4)
-    v = quality.signed_volumes(xyz, tets)
-    tets[v < 0] = tets[v < 0][:, [0, 2, 1, 3]]
     centre = xyz.mean(axis=0)
     r = np.linalg.norm(xyz[tets].mean(axis=1) - centre, axis=1)
     labels = (1 + np.floor(39.999 * r / r.max())).astype(np.int32)

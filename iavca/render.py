@@ -41,6 +41,23 @@ class Panel:
     hidden: tuple[int, ...] = field(default=())  # groups left out (e.g. skin, for a cut-away)
 
 
+def _plotter(pv, n_panels: int, columns: int, panel_size: tuple[int, int]):
+    """An offscreen plotter with a white grid of ``n_panels`` subplots."""
+    rows = -(-n_panels // columns)
+    plotter = pv.Plotter(off_screen=True, shape=(rows, columns), window_size=(panel_size[0] * columns, panel_size[1] * rows), border=False)
+    plotter.set_background("white")
+    return plotter
+
+
+def _save(plotter, path: str | Path, overwrite: bool) -> Path:
+    """Write the plotter's picture to the PNG ``path`` atomically and close it."""
+    path = Path(path)
+    with atomic_outputs(path, overwrite=overwrite) as out:
+        plotter.screenshot(str(out.path))
+    plotter.close()
+    return path
+
+
 def _grid(pv, panel: Panel):
     model = panel.model
     xyz = model.nodes_mm if panel.nodes_mm is None else np.asarray(panel.nodes_mm)
@@ -66,9 +83,7 @@ def render_panels(
 ) -> Path:
     """Render ``panels`` in a grid into the PNG ``path`` (written atomically)."""
     pv = _pyvista()
-    rows = -(-len(panels) // columns)
-    plotter = pv.Plotter(off_screen=True, shape=(rows, columns), window_size=(panel_size[0] * columns, panel_size[1] * rows), border=False)
-    plotter.set_background("white")
+    plotter = _plotter(pv, len(panels), columns, panel_size)
     for k, panel in enumerate(panels):
         plotter.subplot(k // columns, k % columns)
         grid = _grid(pv, panel)
@@ -80,11 +95,7 @@ def render_panels(
         getattr(plotter, f"view_{view}")()
         plotter.reset_camera()
     plotter.link_views()
-    path = Path(path)
-    with atomic_outputs(path, overwrite=overwrite) as out:
-        plotter.screenshot(str(out.path))
-    plotter.close()
-    return path
+    return _save(plotter, path, overwrite)
 
 
 @dataclass(frozen=True)
@@ -100,9 +111,7 @@ def render_skeletons(panels: Sequence[SkeletonPanel], path: str | Path, *, colum
                      panel_size: tuple[int, int] = (360, 520), overwrite: bool = False) -> Path:
     """Stick figures (bones as tubes, joint centres as spheres), one panel each, side view."""
     pv = _pyvista()
-    rows = -(-len(panels) // columns)
-    plotter = pv.Plotter(off_screen=True, shape=(rows, columns), window_size=(panel_size[0] * columns, panel_size[1] * rows), border=False)
-    plotter.set_background("white")
+    plotter = _plotter(pv, len(panels), columns, panel_size)
     for k, panel in enumerate(panels):
         plotter.subplot(k // columns, k % columns)
         pts = np.asarray(panel.centres_mm, float)
@@ -113,8 +122,4 @@ def render_skeletons(panels: Sequence[SkeletonPanel], path: str | Path, *, colum
         plotter.add_text(panel.title, font_size=11, color="black")
         plotter.view_vector((1.0, 0.0, 0.0), viewup=(0.0, 1.0, 0.0))  # from the left side: sagittal plane, y up
         plotter.reset_camera()
-    path = Path(path)
-    with atomic_outputs(path, overwrite=overwrite) as out:
-        plotter.screenshot(str(out.path))
-    plotter.close()
-    return path
+    return _save(plotter, path, overwrite)

@@ -58,15 +58,18 @@ def check_deformer(
             raise ConformanceError(f"{name}: {detail}")
         passed.append(name)
 
+    def check_raises(name: str, call: Callable[[], object]) -> None:
+        try:
+            call()
+        except IavcaError:
+            check(name, True)
+        except Exception as exc:  # noqa: BLE001 - any other exception breaks the contract
+            check(name, False, f"raised {type(exc).__name__}: {exc}")
+        else:
+            check(name, False, "it returned a result")
+
     fresh = factory()
-    try:
-        fresh.deform(SegmentTransforms.identity(seg.segments))
-    except IavcaError:
-        check("deform before fit raises IavcaError", True)
-    except Exception as exc:  # noqa: BLE001
-        check("deform before fit raises IavcaError", False, f"raised {type(exc).__name__}: {exc}")
-    else:
-        check("deform before fit raises IavcaError", False, "it returned a result")
+    check_raises("deform before fit raises IavcaError", lambda: fresh.deform(SegmentTransforms.identity(seg.segments)))
 
     params = [p for p in inspect.signature(fresh.fit).parameters.values() if p.default is inspect.Parameter.empty]
     check("fit takes (rest, segmentation, rig) only", len(params) <= 3 and len(inspect.signature(fresh.fit).parameters) == 3,
@@ -105,14 +108,7 @@ def check_deformer(
     out_rev = deformer.deform(posed.reorder(reversed_names))
     check("transforms are matched by segment name, not order", np.array_equal(out, out_rev), "reordered transforms change the result")
 
-    try:
-        deformer.deform(SegmentTransforms.identity(seg.segments[1:]))
-    except IavcaError:
-        check("a missing segment transform raises IavcaError", True)
-    except Exception as exc:  # noqa: BLE001
-        check("a missing segment transform raises IavcaError", False, f"raised {type(exc).__name__}: {exc}")
-    else:
-        check("a missing segment transform raises IavcaError", False, "it returned a result")
+    check_raises("a missing segment transform raises IavcaError", lambda: deformer.deform(SegmentTransforms.identity(seg.segments[1:])))
 
     out[:] = 0.0  # the caller owns the result: writing to it must not change the deformer
     check("results are not shared between calls", np.array_equal(deformer.deform(posed), again))

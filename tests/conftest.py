@@ -6,25 +6,13 @@ import numpy as np
 import pytest
 
 from iavca import FEModel, NodeSet
-from iavca.quality import signed_volumes
-
-# Six tets of a unit cube around its main diagonal; corner k = (k & 1, k >> 1 & 1, k >> 2 & 1).
-KUHN = np.array([[0, 1, 3, 7], [0, 3, 2, 7], [0, 2, 6, 7], [0, 6, 4, 7], [0, 4, 5, 7], [0, 5, 1, 7]])
-
+from iavca.examples.grid import kuhn_block
 
 def block_mesh(n: int = 3, spacing: float = 10.0, jitter: float = 0.0, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """An n x n x n block of Kuhn-split cubes: (nodes (N, 3), tets (6 n^3, 4)), positively oriented."""
-    g = np.arange(n + 1)
-    x, y, z = np.meshgrid(g, g, g, indexing="ij")
-    xyz = np.column_stack([x.ravel(), y.ravel(), z.ravel()]).astype(float) * spacing
+    xyz, tets = kuhn_block((n, n, n), spacing)
     if jitter:
-        xyz += np.random.default_rng(seed).uniform(-jitter, jitter, xyz.shape) * spacing
-    node = lambda i, j, k: (i * (n + 1) + j) * (n + 1) + k  # noqa: E731
-    i, j, k = (a.ravel() for a in np.meshgrid(np.arange(n), np.arange(n), np.arange(n), indexing="ij"))
-    corners = np.stack([node(i + (c & 1), j + (c >> 1 & 1), k + (c >> 2 & 1)) for c in range(8)], axis=1)
-    tets = corners[:, KUHN].reshape(-1, 4)
-    neg = signed_volumes(xyz, tets) < 0
-    tets[neg] = tets[neg][:, [0, 2, 1, 3]]
+        xyz = xyz + np.random.default_rng(seed).uniform(-jitter, jitter, xyz.shape) * spacing
     return xyz, tets
 
 

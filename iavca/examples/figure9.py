@@ -16,17 +16,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..model import FEModel
-from ..quality import signed_volumes
 from ..rig import Joint, Rig
 from ..segmentation import Segmentation, TransitionRegion
 from ..transforms import RigidTransform, SegmentTransforms
+from .grid import kuhn_block
 
 SEGMENTS = ("segment_a", "segment_b")
 SOFT, BONE_A, BONE_B = 1, 2, 3
 PART_NAMES = {1: "stationary", 2: "transitional", 3: "moving", 4: "bone_a", 5: "bone_b"}
-
-# Six tets of a cube around its main diagonal; corner k = (k & 1, k >> 1 & 1, k >> 2 & 1).
-_KUHN = np.array([[0, 1, 3, 7], [0, 3, 2, 7], [0, 2, 6, 7], [0, 6, 4, 7], [0, 4, 5, 7], [0, 5, 1, 7]])
 
 
 @dataclass(frozen=True)
@@ -51,16 +48,7 @@ def build(
     """Build the bar; every length must be a multiple of ``spacing_mm``."""
     h = spacing_mm
     nx, ny = int(round(2 * half_length_mm / h)), int(round(2 * half_width_mm / h))
-    gx = np.arange(nx + 1) * h - half_length_mm
-    gy = np.arange(ny + 1) * h - half_width_mm
-    x, y, z = np.meshgrid(gx, gy, gy, indexing="ij")
-    xyz = np.column_stack([x.ravel(), y.ravel(), z.ravel()])
-    node = lambda i, j, k: (i * (ny + 1) + j) * (ny + 1) + k  # noqa: E731
-    ci, cj, ck = (a.ravel() for a in np.meshgrid(np.arange(nx), np.arange(ny), np.arange(ny), indexing="ij"))
-    corners = np.stack([node(ci + (c & 1), cj + (c >> 1 & 1), ck + (c >> 2 & 1)) for c in range(8)], axis=1)
-    tets = corners[:, _KUHN].reshape(-1, 4)
-    neg = signed_volumes(xyz, tets) < 0
-    tets[neg] = tets[neg][:, [0, 2, 1, 3]]
+    xyz, tets = kuhn_block((nx, ny, ny), h, (-half_length_mm, -half_width_mm, -half_width_mm))
 
     centre = xyz[tets].mean(axis=1)
     in_bone = (np.abs(centre[:, 1]) < bone_half_width_mm) & (np.abs(centre[:, 2]) < bone_half_width_mm) & (np.abs(centre[:, 0]) > bone_gap_mm)
