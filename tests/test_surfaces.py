@@ -1,0 +1,58 @@
+"""Self-intersection detection and repair of body surfaces; closed primitives for anatomy."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from iavca.avatars.bodies import enclosed_volume_mm3, make_surface, preset
+from iavca.avatars.makehuman import MakeHumanAssets
+from iavca.avatars.primitives import Ellipsoid, Tube
+from iavca.avatars.surface import repair, self_intersections
+
+
+def _closed_and_outward(v: np.ndarray, f: np.ndarray) -> None:
+    edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    _, counts = np.unique(edges, axis=0, return_counts=True)
+    assert np.all(counts == 2)
+    assert enclosed_volume_mm3(v, f) > 0
+
+
+def test_two_crossing_triangles_are_found_and_neighbours_are_not():
+    v = np.array([[0, 0, 0], [10, 0, 0], [0, 10, 0], [2, 2, -5], [3, 3, 5], [2, 8, 5], [10, 10, 0]], float)
+    f = np.array([[0, 1, 2], [3, 4, 5], [1, 6, 2]])
+    assert self_intersections(v, f).tolist() == [[0, 1]]
+
+
+def test_makehuman_skins_are_repaired(tmp_path):
+    assets = MakeHumanAssets()
+    body = make_surface(preset("female_small"), assets)
+    bad = self_intersections(body.vertices_mm, body.triangles)
+    assert len(bad) > 0  # the lips and toes of the evaluated skin cross
+    fixed, moved = repair(body.vertices_mm, body.triangles)
+    assert len(self_intersections(fixed, body.triangles)) == 0
+    assert 0 < moved < 1000 and np.abs(fixed - body.vertices_mm).max() < 6.0
+
+
+@pytest.mark.parametrize("shape", [
+    Tube(np.array([[0.0, 0, 0], [0, 100, 0]]), 12.0),
+    Tube(np.array([[0.0, 0, 0], [30, 50, 0], [30, 120, 20]]), 6.0),
+    Ellipsoid(np.array([5.0, 5, 5]), np.array([40.0, 25, 15])),
+])
+def test_primitives_are_closed_outward_and_match_their_inside_test(shape):
+    v, f = shape.surface(edge_mm=6.0)
+    _closed_and_outward(v, f)
+    assert len(self_intersections(v, f)) == 0
+    rng = np.random.default_rng(0)
+    lo, hi = v.min(axis=0) - 5, v.max(axis=0) + 5
+    pts = rng.uniform(lo, hi, (1500, 3))
+    inside = shape.contains(pts)
+    # inside points lie within the closed surface (winding by volume of tetrahedra cones)
+    p = v[f]
+    a, b, c = p[:, 0][None] - pts[:, None], p[:, 1][None] - pts[:, None], p[:, 2][None] - pts[:, None]
+    la, lb, lc = (np.linalg.norm(x, axis=2) for x in (a, b, c))
+    num = np.einsum("ijk,ijk->ij", a, np.cross(b, c))
+    den = la * lb * lc + np.einsum("ijk,ijk->ij", a, b) * lc + np.einsum("ijk,ijk->ij", a, c) * lb + np.einsum("ijk,ijk->ij", b, c) * la
+    winding = np.arctan2(num, den).sum(axis=1) / (2 * np.pi)
+    agree = (winding > 0.5) == inside
+    assert agree.mean() > 0.98  # the faceted surface differs from the analytic shape by a sliver
