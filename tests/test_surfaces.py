@@ -56,3 +56,27 @@ def test_primitives_are_closed_outward_and_match_their_inside_test(shape):
     winding = np.arctan2(num, den).sum(axis=1) / (2 * np.pi)
     agree = (winding > 0.5) == inside
     assert agree.mean() > 0.98  # the faceted surface differs from the analytic shape by a sliver
+
+
+def test_anatomy_is_placed_inside_the_body_with_every_label():
+    pv = pytest.importorskip("pyvista")
+    from iavca.avatars import anatomy
+    from iavca.avatars.bodies import BodySpec, BodySurface, joint_centres
+    from iavca.avatars.makehuman import DM_TO_MM, MacroParameters
+
+    assets = MakeHumanAssets()
+    all_mm = assets.blend(MacroParameters()) * DM_TO_MM
+    all_mm[:, 1] -= all_mm[: assets.n_skin, 1].min()
+    skin, _ = repair(all_mm[: assets.n_skin], assets.skin_triangles)
+    body = BodySurface(BodySpec(), MacroParameters(), skin, assets.skin_triangles, all_mm)
+    structures = anatomy.place(joint_centres(body, assets), assets.bone_heads_mm(all_mm / DM_TO_MM), skin, assets.skin_triangles)
+    names = {s.name for s in structures}
+    table = anatomy.tissue_table()["labels"]
+    bones = {v["name"] for v in table.values() if v["kind"] == "bone"}
+    assert len(bones) == 25 and bones <= names  # the report's Figure 7A groups
+    assert names <= set(anatomy.label_ids()) and len(table) >= 40
+    surface = pv.PolyData(skin, np.hstack([np.full((len(assets.skin_triangles), 1), 3), assets.skin_triangles]).ravel())
+    depth = pv.PolyData(np.array([s.seed() for s in structures])).compute_implicit_distance(surface)["implicit_distance"]
+    assert np.all(depth < -anatomy.CLEARANCE_MM)  # every structure starts inside the skin
+    femur = next(s for s in structures if s.name == "Femur_R").shape
+    assert np.allclose(femur.points[0], joint_centres(body, assets)["hip_r"])  # the femoral head on the hip centre
