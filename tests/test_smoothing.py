@@ -1,0 +1,31 @@
+import numpy as np
+
+from iavca import FEModel
+from iavca.quality import scaled_jacobians
+from iavca.smoothing import improve_quality, interface_nodes
+
+from conftest import block_mesh, make_model
+
+
+def test_smoothing_repairs_a_squashed_interior_node_and_keeps_fixed_ones():
+    xyz, tets = block_mesh(4, spacing=10.0)
+    centre = np.flatnonzero(np.all(xyz == 20.0, axis=1))[0]
+    xyz = xyz.copy()
+    xyz[centre] += np.array([9.0, -8.0, 2.0])  # far off-centre: slivers and inverted tets
+    model = FEModel.from_arrays(xyz, tets)
+    before = scaled_jacobians(model.nodes_mm, model.tets)
+    assert before.min() < 0.05
+    fixed = interface_nodes(model)
+    result = improve_quality(model, fixed, threshold=0.3)
+    after = scaled_jacobians(result.nodes_mm, model.tets)
+    assert after.min() > 0.3 and result.below_after == 0 and result.moved >= 1
+    assert np.array_equal(result.nodes_mm[fixed], model.nodes_mm[fixed])
+
+
+def test_interface_nodes_are_boundary_and_label_interfaces():
+    model = make_model(4)
+    fixed = interface_nodes(model)
+    assert fixed[model.boundary_nodes].all()
+    labels_per_node = [set(model.labels[model.node_elements.of(i)].tolist()) for i in range(model.n_nodes)]
+    mixed = np.array([len(s) > 1 for s in labels_per_node])
+    assert np.array_equal(fixed, mixed | np.isin(np.arange(model.n_nodes), model.boundary_nodes))
