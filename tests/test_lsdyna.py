@@ -343,3 +343,13 @@ def test_mutated_decks_parse_or_raise_iavca_error(text):
 def test_random_text_parses_or_raises_iavca_error(text):
     result = _read_text("*KEYWORD\n" + text)
     assert result is None or isinstance(result, iavca.FEModel)
+
+
+def test_bytes_that_are_not_utf8_round_trip_verbatim(tmp_path):
+    raw = b"*KEYWORD\n*COMMENT_X\n$ caf\xe9 (latin-1)\n" + (PARTS + "*NODE\n" + GOOD_NODES + "*ELEMENT_SOLID\n" + GOOD_ELEMS).encode()
+    (tmp_path / "a.k").write_bytes(raw)
+    model = iavca.read_model(tmp_path / "a.k")
+    iavca.write_model(model, tmp_path / "b.k")
+    iavca.write_model(model, tmp_path / "b.npz")
+    assert b"$ caf\xe9 (latin-1)" in (tmp_path / "b.k").read_bytes()
+    assert iavca.read_model(tmp_path / "b.npz").keywords == model.keywords

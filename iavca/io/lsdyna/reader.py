@@ -94,7 +94,7 @@ def read(path: str | Path) -> FEModel:
 # ---------------------------------------------------------------------------- files and blocks
 def _split_blocks(path: Path) -> list[_Block]:
     try:
-        text = path.read_bytes().decode("latin-1")
+        text = path.read_bytes().decode("utf-8", "surrogateescape")  # any bytes survive a round trip
     except OSError as exc:
         raise DeckError(f"cannot read the file ({exc.strerror or exc})", path=path) from None
     lines = text.splitlines()

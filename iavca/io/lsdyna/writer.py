@@ -33,7 +33,7 @@ def write(model: FEModel, path: Path, *, split: bool = False, long: bool = False
     """
     path = Path(path)
     if not split:
-        with open(path, "w", encoding="latin-1", newline="\n") as fh:
+        with open(path, "w", encoding="utf-8", errors="surrogateescape", newline="\n") as fh:
             _header(fh, model)
             _verbatim(fh, model)
             _parts(fh, model, long)
@@ -48,12 +48,12 @@ def write(model: FEModel, path: Path, *, split: bool = False, long: bool = False
     written = []
     for name in SPLIT_NAMES:
         target = path.parent / name
-        with open(target, "w", encoding="latin-1", newline="\n") as fh:
+        with open(target, "w", encoding="utf-8", errors="surrogateescape", newline="\n") as fh:
             fh.write("*KEYWORD\n")
             writers[name](fh, model, long)
             fh.write("*END\n")
         written.append(target)
-    with open(path, "w", encoding="latin-1", newline="\n") as fh:
+    with open(path, "w", encoding="utf-8", errors="surrogateescape", newline="\n") as fh:
         _header(fh, model)
         _verbatim(fh, model)
         for name in SPLIT_NAMES:
