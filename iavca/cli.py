@@ -76,7 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
     verbosity.add_argument("-q", "--quiet", action="store_true", help="errors only")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
-    p = sub.add_parser("plugins", help="list registered plugins (formats, ...)")
+    p = sub.add_parser("plugins", help="list registered plugins (formats, deformers)")
     p.set_defaults(func=_cmd_plugins)
 
     p = sub.add_parser("quality", help="mesh quality of a model file")
