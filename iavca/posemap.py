@@ -15,7 +15,7 @@ transforms, which equal OpenSim's body motions to rounding.
 from __future__ import annotations
 
 import tomllib
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -169,7 +169,3 @@ def joint_centres_mm(poses, frame: FrameMap | None = None) -> dict[str, np.ndarr
     frame = frame or FrameMap.default()
     pts = frame.points(poses.joint_centres_m)
     return {name: pts[k] for k, name in enumerate(poses.joints)}
-
-
-def segment_names(poses) -> Sequence[str]:
-    return tuple(poses.bodies)

@@ -132,8 +132,3 @@ class SkinningPlan:
                 pair = np.broadcast_to(np.array([g.first, g.second]), (k, 2))
                 out[g.index] = BLENDS[method](g.points, pair, np.hstack([1.0 - g.w, g.w]), transforms)
         return out
-
-
-def skin(points: np.ndarray, segments: np.ndarray, weights: np.ndarray, transforms: SegmentTransforms, method: str = "lbs") -> np.ndarray:
-    """One-off skinning of ``points`` (see :class:`SkinningPlan` for repeated frames)."""
-    return SkinningPlan.build(points, segments, weights).apply(transforms, method)

@@ -58,10 +58,3 @@ def atomic_outputs(target: Path, *, overwrite: bool = False, source: str | None 
             staging.written.append(target.parent / p.name)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-
-
-def write_text_atomic(path: Path, text: str, *, overwrite: bool = False) -> Path:
-    """Write ``text`` to ``path`` atomically."""
-    with atomic_outputs(Path(path), overwrite=overwrite) as out:
-        out.path.write_text(text, encoding="utf-8")
-    return Path(path)

@@ -99,9 +99,8 @@ class RegionalTPS(DeformerBase):
         xyz = rest.nodes_mm
         self.segments_, self.weights_ = segmentation.skinning_weights(xyz)
         unknown = self._unknown(rest, segmentation)
-        self.known_ = np.flatnonzero(~unknown)
-        k = self.known_
-        self.plan_ = SkinningPlan.build(xyz[k], self.segments_[k], self.weights_[k], rows=k, n_rows=rest.n_nodes)
+        known = self.known_ = np.flatnonzero(~unknown)
+        self.plan_ = SkinningPlan.build(xyz[known], self.segments_[known], self.weights_[known], rows=known, n_rows=rest.n_nodes)
         fits = []
         for k, region in enumerate(segmentation.regions):
             u = np.flatnonzero(unknown & (segmentation.node_region == k))
