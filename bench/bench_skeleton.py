@@ -12,8 +12,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
 from iavca.posemap import PoseMapper, joint_centres_mm
 from iavca.skeleton.cli import named_poses
 from iavca.skeleton.model import Skeleton, resolve_motion

@@ -14,15 +14,13 @@ transforms, which equal OpenSim's body motions to rounding.
 
 from __future__ import annotations
 
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
-from importlib import resources
-from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from .data import package_toml
 from .errors import IavcaError
 from .transforms import SegmentTransforms
 
@@ -32,8 +30,7 @@ class PoseMapError(IavcaError):
 
 
 def _data(name: str) -> dict:
-    with open(Path(str(resources.files("iavca.skeletons") / name)), "rb") as fh:
-        return tomllib.load(fh)
+    return package_toml("iavca.skeletons", name)
 
 
 @dataclass(frozen=True, eq=False)

@@ -3,7 +3,6 @@ import pytest
 
 from iavca import FEModel, NodeSet
 from iavca.errors import ModelError
-from iavca.quality import signed_volumes
 
 from conftest import block_mesh, make_model
 

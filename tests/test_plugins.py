@@ -5,8 +5,6 @@ from __future__ import annotations
 import sys
 import textwrap
 import types
-from pathlib import Path
-
 import numpy as np
 import pytest
 

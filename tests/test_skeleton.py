@@ -10,7 +10,7 @@ import numpy as np
 import opensim as osim
 import pytest
 
-from iavca.errors import IavcaError, InputError, UnknownNameError
+from iavca.errors import InputError, UnknownNameError
 from iavca.posemap import FrameMap, PoseMapper, joint_centres_mm
 from iavca.skeleton.build import write_template
 from iavca.skeleton.cli import joint_centres_from_file, named_poses

@@ -12,13 +12,11 @@ spine, each an ellipsoid, with a thin gap of soft tissue between neighbours.
 from __future__ import annotations
 
 import logging
-import tomllib
 from dataclasses import dataclass, replace
-from importlib import resources
-from pathlib import Path
 
 import numpy as np
 
+from ..data import package_toml
 from ..errors import IavcaError
 from .primitives import Ellipsoid, Tube
 from .surface import self_intersections
@@ -33,8 +31,7 @@ class AnatomyError(IavcaError):
 
 
 def tissue_table() -> dict:
-    with open(Path(str(resources.files("iavca.avatars") / "tissues.toml")), "rb") as fh:
-        return tomllib.load(fh)
+    return package_toml("iavca.avatars", "tissues.toml")
 
 
 def label_ids() -> dict[str, int]:
@@ -176,10 +173,9 @@ def place(joints: dict[str, np.ndarray], heads: dict[str, np.ndarray], skin: np.
     skull = np.array([sw - 12.0, 0.5 * (crown - c0[1]) - 40.0, sd - 14.0])
     out.append(Structure("Skull", Ellipsoid(skull_centre, skull)))
     out.append(Structure("Brain", Ellipsoid(skull_centre + np.array([0.0, 6.0, -4.0]), skull - 12.0), parent="Skull"))
-    # the mandible runs from below the ears to the deepest point of the chin; the teeth sit at
-    # the deepest point between the mouth and the skull base
+    # the mandible is a short bar across the deepest point of the chin; the teeth sit at the
+    # deepest point between the mouth and the skull base
     jaw = _deepest(skin, skin_f, [(0.0, 0.0), (c0[1] - 60.0, c0[1] - 5.0), (c0[2] + 35.0, c0[2] + 120.0)])
-    ear = c0 + np.array([0.0, -8.0, 5.0])
     mandible = np.array([jaw + np.array([-0.25 * sw, 6.0, -12.0]), jaw, jaw + np.array([0.25 * sw, 6.0, -12.0])])
     out.append(Structure("Mandible", Tube(mandible, 6.0)))
     teeth = _deepest(skin, skin_f, [(0.0, 0.0), (jaw[1] + 8.0, c0[1] + 15.0), (c0[2] + 25.0, c0[2] + 110.0)])

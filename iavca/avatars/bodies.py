@@ -12,15 +12,13 @@ Every surface shares the base mesh's vertex order: node-to-node correspondence b
 from __future__ import annotations
 
 import logging
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from importlib import resources
-from pathlib import Path
 
 import numpy as np
 from scipy.optimize import brentq
 
+from ..data import package_toml
 from ..errors import InputError, UnknownNameError
 from .makehuman import DM_TO_MM, MacroParameters, MakeHumanAssets, age_parameter
 
@@ -35,8 +33,7 @@ WEIGHT_SEARCH = (-0.25, 1.6)
 
 
 def _data(name: str) -> dict:
-    with open(Path(str(resources.files("iavca.avatars") / name)), "rb") as fh:
-        return tomllib.load(fh)
+    return package_toml("iavca.avatars", name)
 
 
 @dataclass(frozen=True)

@@ -6,11 +6,11 @@ import argparse
 import json
 import logging
 import tomllib
-from importlib import resources
 from pathlib import Path
 
 import numpy as np
 
+from ..data import package_files
 from ..errors import InputError
 
 log = logging.getLogger(__name__)
@@ -19,8 +19,8 @@ JOINT_SET_PREFIX = "joint_centre:"
 
 
 def named_poses() -> dict[str, Path]:
-    root = resources.files("iavca.skeletons") / "poses"
-    return {p.name[:-4]: Path(str(p)) for p in root.iterdir() if p.name.endswith(".mot")}
+    """Name -> path of the named poses and motions shipped in ``skeletons/poses``."""
+    return package_files("iavca.skeletons", "poses", ".mot")
 
 
 def joint_centres_from_file(path: Path) -> dict[str, np.ndarray]:

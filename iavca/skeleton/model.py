@@ -17,12 +17,12 @@ import logging
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 
 import numpy as np
 import opensim as osim
 
+from ..data import package_path
 from ..errors import IavcaError, InputError, UnknownNameError
 
 log = logging.getLogger(__name__)
@@ -34,7 +34,7 @@ class PoseError(IavcaError):
 
 def template_path() -> Path:
     """The shipped template skeleton ``iavca_template.osim``."""
-    return Path(str(resources.files("iavca.skeletons") / "iavca_template.osim"))
+    return package_path("iavca.skeletons", "iavca_template.osim")
 
 
 @dataclass(frozen=True)

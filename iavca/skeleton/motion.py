@@ -14,12 +14,12 @@ import re
 import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
-from importlib import resources
 from pathlib import Path
 
 import numpy as np
 import opensim as osim
 
+from ..data import package_files
 from ..errors import InputError, UnknownNameError
 from ..io.atomic import atomic_outputs
 
@@ -141,8 +141,7 @@ class CoordinateMap:
 
 def shipped_maps() -> dict[str, Path]:
     """Name -> path of the coordinate maps shipped in ``skeletons/maps``."""
-    root = resources.files("iavca.skeletons") / "maps"
-    return {p.name[:-5]: Path(str(p)) for p in root.iterdir() if p.name.endswith(".toml")}
+    return package_files("iavca.skeletons", "maps", ".toml")
 
 
 def load_map(name_or_path: str | Path) -> CoordinateMap:

@@ -18,12 +18,12 @@ import logging
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
-from importlib import resources
 from pathlib import Path
 
 import numpy as np
 import opensim as osim
 
+from ..data import package_path
 from ..errors import InputError, UnknownNameError
 from ..io.atomic import atomic_outputs
 from ..posemap import FrameMap
@@ -33,7 +33,7 @@ log = logging.getLogger(__name__)
 
 
 def load_joint_map(path: str | Path | None = None) -> dict:
-    path = Path(path) if path is not None else Path(str(resources.files("iavca.skeletons") / "joint_map.toml"))
+    path = Path(path) if path is not None else package_path("iavca.skeletons", "joint_map.toml")
     try:
         with open(path, "rb") as fh:
             data = tomllib.load(fh)
@@ -46,7 +46,7 @@ def load_joint_map(path: str | Path | None = None) -> dict:
 
 
 def load_rest_pose(path: str | Path | None = None) -> dict[str, float]:
-    path = Path(path) if path is not None else Path(str(resources.files("iavca.skeletons") / "rest_pose.toml"))
+    path = Path(path) if path is not None else package_path("iavca.skeletons", "rest_pose.toml")
     with open(path, "rb") as fh:
         return dict(tomllib.load(fh).get("coordinates", {}))
 
