@@ -104,24 +104,11 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _quiet_opensim(level: int) -> None:
-    """OpenSim prints '[info] Loaded model ...' on stdout; follow the CLI's log level instead.
-    (Only the CLI does this: the library leaves the process-wide OpenSim logger alone.)"""
-    import importlib.util
-
-    if importlib.util.find_spec("opensim") is None:  # pragma: no cover
-        return
-    import opensim
-
-    opensim.Logger.setLevelString({logging.DEBUG: "Debug", logging.INFO: "Info"}.get(level, "Warn"))
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     level = logging.ERROR if args.quiet else (logging.WARNING, logging.INFO, logging.DEBUG)[min(args.verbose, 2)]
     logging.basicConfig(level=level, format="%(levelname)s: %(message)s")
-    _quiet_opensim(level)
     if not getattr(args, "func", None):
         parser.print_help()
         return 0

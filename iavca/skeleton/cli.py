@@ -64,9 +64,19 @@ def avatar_joint_centres(avatar: str) -> tuple[dict[str, np.ndarray], float | No
     return joint_centres_from_file(Path(avatar)), None, None
 
 
+def _opensim_log_follows_ours() -> None:
+    """OpenSim prints '[info] Loaded model ...' on stdout; make it follow the CLI's log level.
+    (Only the CLI does this: the library leaves the process-wide OpenSim logger alone.)"""
+    import opensim
+
+    level = logging.getLogger().getEffectiveLevel()
+    opensim.Logger.setLevelString({logging.DEBUG: "Debug", logging.INFO: "Info"}.get(level, "Warn"))
+
+
 def cmd_scale(args: argparse.Namespace) -> int:
     from .scale import scale_skeleton
 
+    _opensim_log_follows_ours()
     centres, mass, rest = avatar_joint_centres(args.avatar)
     mass = args.mass if args.mass is not None else mass
     if mass is None:
@@ -83,6 +93,7 @@ def cmd_show(args: argparse.Namespace) -> int:
     from .model import Skeleton, resolve_motion
     from .motion import read_motion
 
+    _opensim_log_follows_ours()
     skeleton = Skeleton(args.osim)
     poses = named_poses()
     names = args.pose or sorted(poses, key=["standing", "walking", "running", "sitting", "squatting"].index)
