@@ -116,6 +116,13 @@ class Adjacency:
         """(N,) number of elements around each node."""
         return np.diff(self.indptr)
 
+    def of_many(self, nodes: np.ndarray) -> np.ndarray:
+        """The element indices of each of ``nodes`` in turn, concatenated (node order kept)."""
+        nodes = np.asarray(nodes, np.int64)
+        counts = self.indptr[nodes + 1] - self.indptr[nodes]
+        offsets = np.repeat(self.indptr[nodes] - np.concatenate([[0], np.cumsum(counts)[:-1]]), counts)
+        return self.indices[np.arange(int(counts.sum())) + offsets]
+
 
 #: cached_property names that depend on topology only; with_nodes() carries them over.
 _TOPOLOGY_CACHES = (

@@ -39,6 +39,8 @@ class Panel:
     clip_normal: Sequence[float] | None = None  # keep the half on the negative side of this plane through the centre
     clip_origin_mm: Sequence[float] | None = None
     hidden: tuple[int, ...] = field(default=())  # groups left out (e.g. skin, for a cut-away)
+    view_vector: Sequence[float] | None = None  # where the camera is, seen from the model (y stays up); else `view`
+    edges: bool = True  # draw element edges
 
 
 def _plotter(pv, n_panels: int, columns: int, panel_size: tuple[int, int]):
@@ -80,6 +82,7 @@ def render_panels(
     panel_size: tuple[int, int] = (640, 480),
     view: str = "xy",
     overwrite: bool = False,
+    link_views: bool = True,
 ) -> Path:
     """Render ``panels`` in a grid into the PNG ``path`` (written atomically)."""
     pv = _pyvista()
@@ -90,11 +93,15 @@ def render_panels(
         for group, colour in panel.colors.items():
             part = grid.extract_cells(np.flatnonzero(grid.cell_data["group"] == group))
             if part.n_cells:
-                plotter.add_mesh(part, color=colour, show_edges=True, edge_color="#303030", line_width=0.5)
+                plotter.add_mesh(part, color=colour, show_edges=panel.edges, edge_color="#303030", line_width=0.5)
         plotter.add_text(panel.title, font_size=11, color="black")
-        getattr(plotter, f"view_{view}")()
+        if panel.view_vector is not None:
+            plotter.view_vector(tuple(float(c) for c in panel.view_vector), viewup=(0.0, 1.0, 0.0))
+        else:
+            getattr(plotter, f"view_{view}")()
         plotter.reset_camera()
-    plotter.link_views()
+    if link_views:
+        plotter.link_views()
     return _save(plotter, path, overwrite)
 
 

@@ -48,6 +48,65 @@ def interface_nodes(model: FEModel) -> np.ndarray:
     return out
 
 
+#: Opposite-corner order of a tetrahedron's four faces, each seen from outside.
+_FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
+
+
+def interface_normals(model: FEModel, *, max_angle_deg: float = 35.0, materials: np.ndarray | None = None) -> np.ndarray:
+    """(N, 3) unit normals of the nodes that may slide along the one interface they lie on.
+
+    Interfaces are the boundary and the faces between elements of different labels. A node on
+    exactly one interface (one pair of labels) whose face normals stay within ``max_angle_deg``
+    of their mean gets that mean; interior nodes get 0; nodes where interfaces meet or bend
+    sharply get NaN (they must stay fixed). Positive-volume elements are assumed.
+
+    :param materials: (M,) int per element, used instead of the labels to find interfaces
+        (e.g. skin, fat and muscle as one material: their depth split is no surface).
+    """
+    tets = model.tets
+    labels = model.labels if materials is None else np.asarray(materials)
+    faces = tets[:, _FACES].reshape(-1, 3)
+    owner = np.repeat(np.arange(len(tets)), 4)
+    key = np.sort(faces, axis=1)
+    order = np.lexsort(key.T[::-1])
+    key, faces, owner = key[order], faces[order], owner[order]
+    same = np.all(key[1:] == key[:-1], axis=1)
+    first = np.ones(len(key), bool)
+    first[1:] = ~same
+    twin = np.full(len(key), -1)
+    twin[:-1][same] = np.arange(1, len(key))[same]
+    keep = first & ((twin < 0) | (labels[owner] != labels[owner[np.maximum(twin, 0)]]))
+    lo_label = labels[owner[keep]]
+    hi_label = np.where(twin[keep] < 0, -1, labels[owner[np.maximum(twin[keep], 0)]])
+    f = faces[keep]
+    # orient every face of one interface the same way: from the lower label to the higher
+    flip = hi_label > lo_label
+    pair = np.where(flip, lo_label * 1000 + hi_label, hi_label * 1000 + lo_label).astype(np.int64)
+    p = model.nodes_mm[f]
+    n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    n *= np.where(flip, -1.0, 1.0)[:, None]
+    n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-300
+    node = f.ravel()
+    pair3 = np.repeat(pair, 3)
+    normal3 = np.repeat(n, 3, axis=0)
+    out = np.zeros((model.n_nodes, 3))
+    mean = np.zeros((model.n_nodes, 3))
+    np.add.at(mean, node, normal3)
+    mean /= np.linalg.norm(mean, axis=1, keepdims=True) + 1e-300
+    bad = np.zeros(model.n_nodes, bool)
+    pmin = np.full(model.n_nodes, np.iinfo(np.int64).max)
+    pmax = np.full(model.n_nodes, np.iinfo(np.int64).min)
+    np.minimum.at(pmin, node, pair3)
+    np.maximum.at(pmax, node, pair3)
+    on = pmax >= pmin
+    bad[on & (pmin != pmax)] = True
+    cos = np.einsum("ij,ij->i", normal3, mean[node])
+    np.logical_or.at(bad, node, cos < np.cos(np.radians(max_angle_deg)))
+    out[on] = mean[on]
+    out[bad] = np.nan
+    return out
+
+
 def _star_min(nodes: np.ndarray, tets: np.ndarray, pair_node: np.ndarray, pair_tet: np.ndarray, position: np.ndarray) -> np.ndarray:
     """Scaled Jacobian of each (node, tet) pair with the node placed at ``position`` (P, 3)."""
     corners = nodes[tets[pair_tet]]  # (P, 4, 3)
@@ -56,12 +115,56 @@ def _star_min(nodes: np.ndarray, tets: np.ndarray, pair_node: np.ndarray, pair_t
     return _sj_from_corners(np.transpose(corners, (1, 0, 2)))
 
 
-def improve_quality(model: FEModel, fixed: np.ndarray, *, threshold: float = 0.2, sweeps: int = 10, relax: tuple[float, ...] = (1.0, 0.5, 0.25)) -> SmoothingResult:
+def _lift_directions(nodes: np.ndarray, tets: np.ndarray, sj: np.ndarray, pair_node: np.ndarray, pair_tet: np.ndarray, starts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For each candidate node: the unit normal of the face opposite it in its worst element,
+    pointing towards the node (moving along it raises that element), and the star's mean edge
+    length (the step scale)."""
+    group = np.repeat(np.arange(len(starts)), np.diff(np.append(starts, len(pair_tet))))
+    worst_pos = np.lexsort((sj[pair_tet], group))[starts]
+    tet = tets[pair_tet[worst_pos]]
+    node = pair_node[worst_pos]
+    other = np.sort(np.where(tet == node[:, None], -1, tet), axis=1)[:, 1:]  # the opposite face
+    a, b, c = (nodes[other[:, k]] for k in range(3))
+    normal = np.cross(b - a, c - a)
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True) + 1e-300
+    side = np.einsum("ij,ij->i", nodes[node] - a, normal)
+    normal *= np.where(side < 0, -1.0, 1.0)[:, None]
+    edges = np.linalg.norm(nodes[tets[pair_tet]] - nodes[pair_node][:, None, :], axis=2).sum(axis=1) / 3.0
+    scale = np.add.reduceat(edges, starts) / np.diff(np.append(starts, len(pair_tet)))
+    return normal, scale
+
+
+def _trials(nodes, tets, sj, candidates, pair_node, pair_tet, starts, centroid, relax, rng, n_random):
+    """Candidate positions (C, 3) for the nodes, tried in turn: part of the way to the
+    neighbour centroid, steps lifting the node off its worst element's opposite face, then
+    ``n_random`` random steps of up to 0.4 of the star's mean edge (a random search that
+    frees nodes the first two leave stuck)."""
+    here = nodes[candidates]
+    for f in relax:
+        yield here + f * (centroid - here)
+    normal, scale = _lift_directions(nodes, tets, sj, pair_node, pair_tet, starts)
+    for step in (0.3, 0.15, 0.07, 0.03):
+        yield here + step * scale[:, None] * normal
+    for _ in range(n_random):
+        direction = rng.normal(size=here.shape)
+        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+        yield here + direction * (rng.uniform(0.0, 0.4, size=(len(here), 1)) * scale[:, None])
+
+
+def improve_quality(model: FEModel, fixed: np.ndarray, *, threshold: float = 0.2, sweeps: int = 10, relax: tuple[float, ...] = (1.0, 0.5, 0.25),
+                    normals: np.ndarray | None = None, n_random: int = 16, seed: int = 0) -> SmoothingResult:
     """Smooth the free nodes of elements with a scaled Jacobian below ``threshold``.
 
     :param fixed: (N,) bool, nodes that must not move.
     :param relax: fractions of the way to the neighbour centroid tried, in order.
+    :param normals: (N, 3) from :func:`interface_normals`: nodes with a nonzero normal move only
+        in the plane normal to it (they slide along their interface), NaN rows are fixed.
+    :param n_random: random trial moves per node and sweep (``seed`` makes them repeatable).
     """
+    rng = np.random.default_rng(seed)
+    if normals is not None:
+        fixed = fixed | np.isnan(normals).any(axis=1)
+        normals = np.nan_to_num(normals)
     nodes = model.nodes_mm.copy()
     tets = model.tets
     adj = model.node_elements
@@ -77,7 +180,7 @@ def improve_quality(model: FEModel, fixed: np.ndarray, *, threshold: float = 0.2
             break
         counts = adj.counts()[candidates]
         pair_node = np.repeat(candidates, counts)
-        pair_tet = np.concatenate([adj.of(c) for c in candidates])
+        pair_tet = adj.of_many(candidates)
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
         current = np.minimum.reduceat(sj[pair_tet], starts)
         # neighbour centroid: mean of the other corners of the node's elements
@@ -85,8 +188,11 @@ def improve_quality(model: FEModel, fixed: np.ndarray, *, threshold: float = 0.2
         centroid = np.add.reduceat(others, starts) / (3.0 * counts[:, None])
         best = nodes[candidates].copy()
         best_q = current.copy()
-        for f in relax:
-            trial = nodes[candidates] + f * (centroid - nodes[candidates])
+        for trial in _trials(nodes, tets, sj, candidates, pair_node, pair_tet, starts, centroid, relax, rng, n_random):
+            if normals is not None:  # keep sliding nodes on their interface's tangent plane
+                step = trial - nodes[candidates]
+                nrm = normals[candidates]
+                trial = nodes[candidates] + step - np.einsum("ij,ij->i", step, nrm)[:, None] * nrm
             q = np.minimum.reduceat(_star_min(nodes, tets, pair_node, pair_tet, np.repeat(trial, counts, axis=0)), starts)
             better = q > best_q + 1e-9
             best[better] = trial[better]
@@ -94,18 +200,54 @@ def improve_quality(model: FEModel, fixed: np.ndarray, *, threshold: float = 0.2
         move = best_q > current + 1e-9
         if not move.any():
             break
-        old = nodes.copy()
-        nodes[candidates[move]] = best[move]
-        new_sj = scaled_jacobians(nodes, tets)
+        movers = candidates[move]
+        old = nodes[movers].copy()
+        nodes[movers] = best[move]
+        around = np.unique(adj.of_many(movers))
+        new_sj = sj.copy()
+        new_sj[around] = scaled_jacobians(nodes, tets[around])
         # undo moves around elements that got worse through two nodes moving at once
-        worse = np.flatnonzero((new_sj < sj - 1e-9) & (new_sj < threshold))
+        worse = around[(new_sj[around] < sj[around] - 1e-9) & (new_sj[around] < threshold)]
         if worse.size:
-            undo = np.unique(tets[worse])
-            nodes[undo] = old[undo]
-            new_sj = scaled_jacobians(nodes, tets)
-        moved_any |= np.any(nodes != old, axis=1)
+            undo = np.intersect1d(np.unique(tets[worse]), movers)
+            nodes[undo] = old[np.searchsorted(movers, undo)]
+            new_sj[around] = scaled_jacobians(nodes, tets[around])
+        moved_any[movers] |= np.any(nodes[movers] != old, axis=1)
         sj = new_sj
     result = SmoothingResult(nodes, int(moved_any.sum()), done, below_before, int(np.sum(sj < threshold)), min_before, float(sj.min()))
     log.info("smoothing: %d nodes moved in %d sweeps; elements below %.2f: %d -> %d; min scaled Jacobian %.3f -> %.3f",
              result.moved, result.sweeps, threshold, result.below_before, result.below_after, result.min_before, result.min_after)
     return result
+
+
+def untangle(model: FEModel, fixed: np.ndarray, *, rounds: int = 10, threshold: float = 1e-3) -> np.ndarray:
+    """Last-resort untangling of the few elements left inverted: each free node of an element
+    below ``threshold`` in turn goes where the worst scaled Jacobian of its elements is largest
+    (Nelder-Mead from its position, Gauss-Seidel over the nodes). Returns (N, 3) positions."""
+    from scipy.optimize import minimize
+
+    nodes = model.nodes_mm.copy()
+    tets = model.tets
+    adj = model.node_elements
+    for _ in range(rounds):
+        sj = scaled_jacobians(nodes, tets)
+        candidates = np.unique(tets[sj < threshold])
+        candidates = candidates[~fixed[candidates]]
+        if not candidates.size:
+            break
+        for node in candidates:
+            star = adj.of(node)
+            corners = nodes[tets[star]]
+            slot = tets[star] == node
+            scale = float(np.linalg.norm(corners - nodes[node], axis=2).mean())
+
+            def worst(x: np.ndarray) -> float:
+                corners[slot] = nodes[node] + x * scale
+                return -float(_sj_from_corners(np.transpose(corners, (1, 0, 2))).min())
+
+            before = worst(np.zeros(3))
+            found = minimize(worst, np.zeros(3), method="Nelder-Mead", options={"xatol": 1e-4, "fatol": 1e-6, "maxiter": 300,
+                                                                              "initial_simplex": np.vstack([np.zeros(3), 0.2 * np.eye(3)])})
+            if found.fun < before - 1e-9:
+                nodes[node] = nodes[node] + found.x * scale
+    return nodes

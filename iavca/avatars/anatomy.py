@@ -38,6 +38,16 @@ def label_ids() -> dict[str, int]:
     return {v["name"]: int(k) for k, v in tissue_table()["labels"].items()}
 
 
+#: Skin, subcutaneous fat and muscle: one mesher region, split by depth after meshing.
+DEPTH_SPLIT_LABELS = (1, 2, 3)
+
+
+def mesher_regions(labels: np.ndarray) -> np.ndarray:
+    """(M,) labels with the depth split undone (skin and fat back to muscle): the regions whose
+    interfaces are real surfaces, for :func:`iavca.smoothing.interface_normals`."""
+    return np.where(np.isin(labels, DEPTH_SPLIT_LABELS), DEPTH_SPLIT_LABELS[-1], labels)
+
+
 @dataclass(frozen=True, eq=False)
 class Structure:
     """One closed piece of anatomy: tissue name, primitive, and the structure it lies inside."""
@@ -55,10 +65,25 @@ class Structure:
             return replace(self, shape=Tube(middle + (s.points - middle) * (0.5 + 0.5 * factor), s.radius * factor))
         return replace(self, shape=Ellipsoid(s.centre, s.semi_axes * factor, s.axes))
 
-    def seed(self) -> np.ndarray:
-        """A point inside the structure (for the mesher's region attribute)."""
+    def seed(self, children: list[Structure] = ()) -> np.ndarray:
+        """A point inside the structure and outside ``children`` (the structures it holds), for
+        the mesher's region attribute."""
         s = self.shape
-        return s.centre if isinstance(s, Ellipsoid) else s.centre()
+        centre = s.centre if isinstance(s, Ellipsoid) else s.centre()
+        if not children:
+            return centre
+        half = s.semi_axes.max() if isinstance(s, Ellipsoid) else s.radius + 0.5 * np.ptp(s.points, axis=0).max()
+        trial = centre + np.random.default_rng(0).uniform(-half, half, size=(20000, 3))
+        ok = s.contains(trial)
+        for c in children:
+            ok &= ~c.shape.contains(trial)
+        if ok.any():
+            return trial[np.flatnonzero(ok)[0]]
+        raise AnatomyError(f"no point of {self.name} lies outside the structures inside it ({', '.join(c.name for c in children)})")
+
+    def edge_mm(self, edge_mm: float, min_edge_mm: float) -> float:
+        """Surface edge length for this structure: ``edge_mm``, finer for thin structures."""
+        return float(min(edge_mm, max(min_edge_mm, 0.9 * self.shape.thickness_mm)))
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -132,10 +157,10 @@ def place(joints: dict[str, np.ndarray], heads: dict[str, np.ndarray], skin: np.
         below = levels[k] - levels[k - 1] if k else levels[1] - levels[0]
         axis = _unit(below)
         spacing = float(np.linalg.norm(below))
-        out.append(Structure("Intervertebral_disc", Ellipsoid(levels[k], np.array([0.9 * widths[k], 0.06 * spacing, 0.8 * widths[k]]), _frame(axis, front))))
+        out.append(Structure("Intervertebral_disc", Ellipsoid(levels[k], np.array([0.9 * widths[k], 0.10 * spacing, 0.8 * widths[k]]), _frame(axis, front))))
         if k + 1 < len(levels):
             upper = levels[k + 1] - levels[k]
-            out.append(Structure("Vertebrae", Ellipsoid(0.5 * (levels[k] + levels[k + 1]), np.array([widths[k], 0.25 * np.linalg.norm(upper), 0.85 * widths[k]]), _frame(upper, front))))
+            out.append(Structure("Vertebrae", Ellipsoid(0.5 * (levels[k] + levels[k + 1]), np.array([widths[k], 0.29 * np.linalg.norm(upper), 0.85 * widths[k]]), _frame(upper, front))))
     cord = np.array([levels[5], levels[17], levels[-3]]) - front * (widths[[5, 17, -3]] * 0.85 + 8.0)[:, None]
     out.append(Structure("Spinal_cord", Tube(cord, 3.5)))
 
@@ -148,10 +173,13 @@ def place(joints: dict[str, np.ndarray], heads: dict[str, np.ndarray], skin: np.
     cage_centre = np.array([0.0, 0.5 * (y_low + y_high), spine_front + depth])
     outer = np.array([hw - 40.0, 0.5 * (y_high - y_low), depth])
     out.append(Structure("Ribs", Ellipsoid(cage_centre, outer)))
-    inner = outer - 11.0
+    inner = outer - 11.0  # the rib cage is an 11 mm shell around the thoracic cavity
+    out.append(Structure("Thoracic_cavity", Ellipsoid(cage_centre, inner), parent="Ribs"))
     for side, sign in (("L", 1.0), ("R", -1.0)):
-        out.append(Structure(f"Lung_{side}", Ellipsoid(cage_centre + np.array([sign * 0.50 * inner[0], 0.1 * inner[1], -0.1 * inner[2]]), inner * np.array([0.34, 0.70, 0.55])), parent="Ribs"))
-    out.append(Structure("Heart", Ellipsoid(cage_centre + np.array([0.05 * inner[0], -0.45 * inner[1], 0.35 * inner[2]]), np.array([0.12 * inner[0], 0.22 * inner[1], 0.28 * inner[2]])), parent="Ribs"))
+        out.append(Structure(f"Lung_{side}", Ellipsoid(cage_centre + np.array([sign * 0.52 * inner[0], 0.05 * inner[1], -0.1 * inner[2]]), inner * np.array([0.40, 0.80, 0.70])),
+                             parent="Thoracic_cavity"))
+    out.append(Structure("Heart", Ellipsoid(cage_centre + np.array([0.05 * inner[0], -0.45 * inner[1], 0.40 * inner[2]]), np.array([0.14 * inner[0], 0.24 * inner[1], 0.30 * inner[2]])),
+                         parent="Thoracic_cavity"))
     out.append(Structure("Trachea", Tube(np.array([j["C7_T1"] + 38.0 * front + 25.0 * up, np.array([0.0, y_high + 14.0, cage_centre[2]])]), 7.0)))
 
     y_ab = 0.5 * (j["L3_L4"][1] + j["T12_L1"][1])
@@ -191,15 +219,22 @@ def _size(shape: Tube | Ellipsoid) -> float:
     return shape.radius**2 * (length + shape.radius)
 
 
-def fit(structures: list[Structure], skin_v: np.ndarray, skin_f: np.ndarray, *, edge_mm: float, rounds: int = 25) -> list[tuple[Structure, np.ndarray, np.ndarray]]:
+def fit(structures: list[Structure], skin_v: np.ndarray, skin_f: np.ndarray, *, edge_mm: float, min_edge_mm: float | None = None,
+        rounds: int = 25) -> list[tuple[Structure, np.ndarray, np.ndarray]]:
     """Shrink structures until each lies ``CLEARANCE_MM`` inside the skin and no two surfaces
-    cross; returns (structure, vertices, triangles) for each kept one."""
+    cross; returns (structure, vertices, triangles) for each kept one. Surfaces have edges of
+    ``edge_mm``, down to ``min_edge_mm`` (default a third of it) on thin structures."""
+    min_edge_mm = edge_mm / 3.0 if min_edge_mm is None else min_edge_mm
     import pyvista as pv
 
     skin = pv.PolyData(skin_v, np.hstack([np.full((len(skin_f), 1), 3), skin_f]).ravel())
     current = list(structures)
+    made: dict[Structure, tuple[np.ndarray, np.ndarray]] = {}
     for _ in range(rounds):
-        surfaces = [s.shape.surface(edge_mm) for s in current]
+        for s in current:  # a structure's surface is made again only when it was shrunk
+            if s not in made:
+                made[s] = s.shape.surface(s.edge_mm(edge_mm, min_edge_mm))
+        surfaces = [made[s] for s in current]
         changed = False
         for k, (s, (v, f)) in enumerate(zip(current, surfaces)):
             d = pv.PolyData(v).compute_implicit_distance(skin)["implicit_distance"]
@@ -208,6 +243,9 @@ def fit(structures: list[Structure], skin_v: np.ndarray, skin_f: np.ndarray, *, 
                 if pv.PolyData(s.seed()[None]).compute_implicit_distance(skin)["implicit_distance"][0] > -CLEARANCE_MM:
                     raise AnatomyError(f"{s.name} is placed outside the skin (its centre {np.round(s.seed(), 1).tolist()} mm)")
                 current[k] = s.shrunk(0.9)
+                for c, child in enumerate(current):  # what lies inside shrinks with it
+                    if child.parent == s.name:
+                        current[c] = child.shrunk(0.9)
                 changed = True
         if changed:
             continue

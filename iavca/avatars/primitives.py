@@ -8,8 +8,11 @@ checked exactly, and its surface (vertices (V, 3) mm, triangles (T, 3), outward)
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
+
+from ..errors import OptionalDependencyError
 
 
 def _orient_outward(v: np.ndarray, f: np.ndarray) -> np.ndarray:
@@ -42,6 +45,10 @@ class Tube:
             t = np.clip((x - a) @ d / (d @ d), 0.0, 1.0)
             best = np.minimum(best, np.linalg.norm(x - (a + t[:, None] * d), axis=1))
         return best
+
+    @property
+    def thickness_mm(self) -> float:
+        return 2.0 * self.radius
 
     def centre(self) -> np.ndarray:
         return self.points[len(self.points) // 2] if len(self.points) % 2 else 0.5 * (self.points[len(self.points) // 2 - 1] + self.points[len(self.points) // 2])
@@ -95,7 +102,9 @@ class Tube:
         return v, _orient_outward(v, f)
 
 
+@lru_cache(maxsize=8)
 def _icosphere(subdivisions: int) -> tuple[np.ndarray, np.ndarray]:
+    """Unit icosphere (vertices, triangles), read-only (cached: a pure function of its level)."""
     t = (1 + 5**0.5) / 2
     v = [[-1, t, 0], [1, t, 0], [-1, -t, 0], [1, -t, 0], [0, -1, t], [0, 1, t], [0, -1, -t], [0, 1, -t], [t, 0, -1], [t, 0, 1], [-t, 0, -1], [-t, 0, 1]]
     f = [[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4], [11, 10, 2], [10, 7, 6], [7, 1, 8],
@@ -118,7 +127,10 @@ def _icosphere(subdivisions: int) -> tuple[np.ndarray, np.ndarray]:
             ab, bc, ca = mid(a, b), mid(b, c), mid(c, a)
             new += [[a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca]]
         faces = new
-    return np.array(verts), np.array(faces, np.int64)
+    out = np.array(verts), np.array(faces, np.int64)
+    for a in out:
+        a.flags.writeable = False
+    return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -136,10 +148,25 @@ class Ellipsoid:
         return np.einsum("ij,ij->i", self.local(x), self.local(x)) < 1.0
 
     def surface(self, edge_mm: float) -> tuple[np.ndarray, np.ndarray]:
-        mean_radius = float(np.mean(self.semi_axes))
-        area = 4 * np.pi * mean_radius**2
-        target_faces = area / (0.433 * edge_mm**2)
-        sub = int(np.clip(np.ceil(np.log(max(target_faces, 20) / 20) / np.log(4)), 1, 5))
-        v, f = _icosphere(sub)
-        x = self.centre + (v * self.semi_axes) @ self.axes.T
-        return x, _orient_outward(x, f)
+        """Evenly triangulated surface with edges of about ``edge_mm``: a fine icosphere
+        stretched onto the ellipsoid, clustered into equal-area cells (ACVD, ``pyacvd``) and
+        projected back, so that flat ellipsoids (discs, scapulae) get no stretched triangles."""
+        try:
+            import pyacvd
+            import pyvista as pv
+        except ImportError as exc:  # pragma: no cover - both come with the dev and mesher extras
+            raise OptionalDependencyError("pyacvd", "even ellipsoid surfaces", "mesher") from exc
+        v, f = _icosphere(5)
+        x = v * self.semi_axes
+        mesh = pv.PolyData(x, np.hstack([np.full((len(f), 1), 3), f]).ravel())
+        clusters = pyacvd.Clustering(mesh)
+        clusters.cluster(max(12, int(mesh.area / (0.433 * edge_mm**2)) // 2 + 2))
+        even = clusters.create_mesh()
+        local = np.asarray(even.points) / self.semi_axes
+        local /= np.linalg.norm(local, axis=1, keepdims=True)
+        points = self.centre + (local * self.semi_axes) @ self.axes.T
+        return points, _orient_outward(points, np.asarray(even.faces).reshape(-1, 4)[:, 1:].astype(np.int64))
+
+    @property
+    def thickness_mm(self) -> float:
+        return 2.0 * float(self.semi_axes.min())
