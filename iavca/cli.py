@@ -98,9 +98,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace existing output files")
     p.set_defaults(func=_cmd_convert)
 
+    from .avatars.cli import add_parser as add_avatar
     from .skeleton.cli import add_parser as add_skeleton
 
     add_skeleton(sub)
+    add_avatar(sub)
     return parser
 
 

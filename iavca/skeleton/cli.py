@@ -10,12 +10,11 @@ from pathlib import Path
 
 import numpy as np
 
+from ..avatars.store import JOINT_SET_PREFIX
 from ..data import package_files
 from ..errors import InputError
 
 log = logging.getLogger(__name__)
-
-JOINT_SET_PREFIX = "joint_centre:"
 
 
 def named_poses() -> dict[str, Path]:

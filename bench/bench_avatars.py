@@ -1,0 +1,102 @@
+"""Embedded avatars: every preset at both resolutions, then a sweep of random parametric bodies.
+
+Prints, per preset and resolution: nodes, tets, labels, total volume against mass / 1.01 kg/L,
+bone volume share, quality (inverted, share below scaled Jacobian 0.2, min dihedral), time to
+make (uncached); then the sweep's worst figures. Usage:
+
+    .venv/bin/python bench/bench_avatars.py [--sweep N] [--resolution small|standard|both] [--png DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import time
+
+import numpy as np
+
+from iavca.avatars.bodies import BodySpec, BODY_DENSITY_KG_PER_L, preset, presets
+from iavca.avatars.make import make_individual
+from iavca.avatars.store import load
+from iavca.quality import assess, signed_volumes
+
+
+def volumes(model, std) -> tuple[float, float, dict[str, float]]:
+    """(total L, bone share, label name -> L)."""
+    v = signed_volumes(model.nodes_mm, model.tets)
+    per = np.bincount(model.labels, weights=v) / 1e6
+    named = {model.label_names[int(k)]: float(per[k]) for k in model.label_ids}
+    bone = float(sum(per[k] for k in std.bone_labels if k < len(per)))
+    return float(v.sum() / 1e6), bone / float(v.sum() / 1e6), named
+
+
+def row(name: str, spec: BodySpec, resolution: str, png_dir: str | None) -> dict:
+    std = load(resolution)
+    start = time.perf_counter()
+    model, report = make_individual(spec, resolution, title=name)
+    seconds = time.perf_counter() - start
+    q = assess(model)
+    total, bone_share, named = volumes(model, std)
+    expected = spec.mass_kg / BODY_DENSITY_KG_PER_L
+    if png_dir:
+        from iavca.avatars.views import render_avatar
+
+        render_avatar(model, f"{png_dir}/{name}_{resolution}.png", title=f"{name} ({resolution})", overwrite=True)
+    return dict(name=name, resolution=resolution, nodes=model.n_nodes, tets=model.n_elements, labels=len(model.label_ids), volume_l=total,
+                expected_l=expected, bone_share=bone_share, inverted=q.n_inverted, below=q.share_sj_below_threshold,
+                min_dihedral=q.min_dihedral_deg, inverted_before=report.inverted_before_repair, seconds=seconds, named=named)
+
+
+def print_rows(rows: list[dict]) -> None:
+    print("| avatar | resolution | nodes | tets | labels | volume L (mass/1.01) | bone share | inverted (before repair) | SJ < 0.2 | min dihedral deg | time s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['name']} | {r['resolution']} | {r['nodes']:,} | {r['tets']:,} | {r['labels']} | {r['volume_l']:.1f} ({r['expected_l']:.1f}, "
+              f"{100 * (r['volume_l'] / r['expected_l'] - 1):+.1f} %) | {100 * r['bone_share']:.1f} % | {r['inverted']} ({r['inverted_before']}) | "
+              f"{100 * r['below']:.2f} % | {r['min_dihedral']:.2f} | {r['seconds']:.1f} |")
+
+
+def random_specs(n: int, seed: int = 1) -> list[BodySpec]:
+    rng = np.random.default_rng(seed)
+    out = []
+    while len(out) < n:
+        sex = str(rng.choice(["male", "female"]))
+        height = float(rng.uniform(1.50, 1.95) if sex == "male" else rng.uniform(1.45, 1.85))
+        bmi = float(rng.uniform(18.5, 32.0))
+        try:
+            out.append(BodySpec(sex=sex, age_years=float(rng.uniform(18, 70)), height_m=round(height, 3), mass_kg=round(bmi * height**2, 1),
+                                muscle=float(rng.uniform(0.2, 0.9))))
+        except Exception:  # noqa: BLE001 - out-of-range draws are redrawn
+            continue
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--sweep", type=int, default=20)
+    parser.add_argument("--resolution", default="both")
+    parser.add_argument("--sweep-resolution", default="standard")
+    parser.add_argument("--png", help="directory for a PNG of every preset")
+    parser.add_argument("--volumes", action="store_true", help="print per-label volumes of each preset")
+    args = parser.parse_args()
+    logging.basicConfig(level=logging.WARNING)
+    resolutions = ["small", "standard"] if args.resolution == "both" else [args.resolution]
+    rows = [row(name, preset(name), res, args.png) for res in resolutions for name in presets()]
+    print_rows(rows)
+    if args.volumes:
+        names = sorted({k for r in rows for k in r["named"]})
+        print("\n| label | " + " | ".join(f"{r['name']} {r['resolution']}" for r in rows) + " |")
+        print("|---|" + "---|" * len(rows))
+        for n in names:
+            print(f"| {n} | " + " | ".join(f"{r['named'].get(n, 0.0):.3f}" for r in rows) + " |")
+    if args.sweep:
+        sweep = [row(f"body{k:02d}", spec, args.sweep_resolution, None) for k, spec in enumerate(random_specs(args.sweep))]
+        print(f"\nSweep of {len(sweep)} random parametric bodies at {args.sweep_resolution}:")
+        print_rows(sweep)
+        worst = max(sweep, key=lambda r: (r["inverted"], r["below"]))
+        print(f"\nworst: inverted {max(r['inverted'] for r in sweep)}, SJ < 0.2 {100 * max(r['below'] for r in sweep):.2f} %, "
+              f"min dihedral {min(r['min_dihedral'] for r in sweep):.2f} deg, slowest {max(r['seconds'] for r in sweep):.1f} s ({worst['name']})")
+
+
+if __name__ == "__main__":
+    main()

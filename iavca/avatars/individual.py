@@ -1,0 +1,241 @@
+"""Individualization: the standard anatomy deformed into one individual's body.
+
+Every avatar keeps the standard anatomy's node and element order (node-to-node and
+element-to-element correspondence, as the report's IAVCAs). For a target skin (a MakeHuman
+body with the base mesh's vertex order) and its joint centres:
+
+1. skin nodes move exactly as the target skin does at their barycentric embedding in the
+   MakeHuman skin triangles (``StandardAnatomy.skin_triangle`` / ``skin_bary``): a node on
+   the standard skin lands on the target skin;
+2. a thin-plate spline (:class:`iavca.rbf.ThinPlateSpline`) of the displacements of
+   ``n_controls`` skin nodes (farthest-point subset) and of the joint centres places every
+   node provisionally;
+3. each bone label is set to the affine map that best fits those positions on its nodes,
+   passing through its joint-centre nodes (bones are scaled and sheared per segment, never
+   bent), and the joint-centre nodes go exactly onto the target joint centres;
+4. the soft tissue and organs follow a second spline from the skin, the bone surfaces and
+   the joint nodes (the report's hybrid: soft tissue morphed from skin and bone nodes);
+5. a quality repair (:func:`iavca.smoothing.improve_quality`, joint nodes fixed): first
+   inverted elements are untangled (skin and bone-surface nodes may slide along their
+   surfaces there), then poor elements improved with skin and bones fixed.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ..model import FEModel
+from ..quality import assess, scaled_jacobians
+from ..rbf import ThinPlateSpline
+from ..smoothing import improve_quality, interface_normals, untangle
+from .anatomy import mesher_regions
+from .store import StandardAnatomy
+
+log = logging.getLogger(__name__)
+
+#: A joint centre this close to a bone's nodes pins the bone's affine map (the knee centre
+#: pins femur and tibia, the hip centre the femur).
+JOINT_REACH_MM = 30.0
+#: A bone piece thinner than this (RMS spread of its nodes along its thinnest direction, mm)
+#: gets a similarity map, not an affine one.
+MIN_AFFINE_SPREAD_MM = 6.0
+#: Bone pieces with fewer nodes (the small resolution's cervical vertebrae and discs) follow
+#: the first spline instead of a map of their own, so the thin gaps between them stay valid.
+MIN_MAPPED_NODES = 130
+#: Depth over which the skin's own movement (beyond the spline's) fades out, mm.
+SKIN_LAYER_MM = 30.0
+
+
+@dataclass(frozen=True)
+class IndividualReport:
+    """What individualization did: controls, inverted elements before and after the repair,
+    the share below scaled Jacobian 0.2, the smallest dihedral angle, and the time."""
+
+    n_controls: int
+    inverted_before_repair: int
+    inverted: int
+    share_below_0_2: float
+    min_dihedral_deg: float
+    seconds: float
+
+
+def farthest_points(points: np.ndarray, k: int) -> np.ndarray:
+    """Indices of ``k`` points spread over ``points`` (N, 3) by farthest-point sampling (seeded
+    at the first point: deterministic)."""
+    k = min(k, len(points))
+    chosen = np.empty(k, np.int64)
+    chosen[0] = 0
+    dist = np.linalg.norm(points - points[0], axis=1)
+    for i in range(1, k):
+        chosen[i] = int(np.argmax(dist))
+        dist = np.minimum(dist, np.linalg.norm(points - points[chosen[i]], axis=1))
+    return chosen
+
+
+def _similarity_fit(source: np.ndarray, target: np.ndarray, weight: np.ndarray) -> np.ndarray:
+    """(4, 3) map ``[x 1] @ A`` of a rotation, a uniform scale and a translation fitting source
+    to target in weighted least squares (Umeyama 1991)."""
+    w = weight / weight.sum()
+    mu_s, mu_t = w @ source, w @ target
+    s, t = source - mu_s, target - mu_t
+    u, sigma, vt = np.linalg.svd((t * w[:, None]).T @ s)
+    d = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
+    rotation = u @ d @ vt
+    scale = float(np.trace(np.diag(sigma) @ d) / (w @ np.einsum("ij,ij->i", s, s)))
+    linear = (scale * rotation).T
+    return np.vstack([linear, mu_t - mu_s @ linear])
+
+
+def _affine_fit(source: np.ndarray, target: np.ndarray, weight: np.ndarray) -> np.ndarray:
+    """(4, 3) affine map ``[x 1] @ A`` minimizing the weighted squared error source -> target;
+    the similarity fit instead where an affine map is ill-posed or would flip the piece (flat
+    or small pieces such as discs: their thin direction is barely sampled)."""
+    x = np.column_stack([source, np.ones(len(source))]) * weight[:, None]
+    fit = np.linalg.lstsq(x, target * weight[:, None], rcond=None)[0]
+    spread = np.linalg.svd(source - source.mean(axis=0), compute_uv=False) / np.sqrt(len(source))
+    stretch = np.linalg.svd(fit[:3], compute_uv=False)
+    if spread.min() < MIN_AFFINE_SPREAD_MM or np.linalg.det(fit[:3]) <= 0 or stretch.max() > 2.0 * stretch.min():
+        return _similarity_fit(source, target, weight)
+    return fit
+
+
+def _bone_pieces(tets: np.ndarray, labels: np.ndarray, bone_labels, n_nodes: int) -> list[np.ndarray]:
+    """Node indices of each connected piece of each bone label (each vertebra and disc is its
+    own piece: the column bends between them)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    pieces = []
+    for label in bone_labels:
+        t = tets[labels == label]
+        if not len(t):
+            continue
+        rows = np.repeat(t[:, :1], 3, axis=1).ravel()
+        graph = coo_matrix((np.ones(rows.size), (rows, t[:, 1:].ravel())), shape=(n_nodes, n_nodes))
+        _, component = connected_components(graph, directed=False)
+        nodes = np.unique(t)
+        for c in np.unique(component[nodes]):
+            piece = nodes[component[nodes] == c]
+            if piece.size >= 4:
+                pieces.append(piece)
+    return pieces
+
+
+def _fade_in(at: np.ndarray, residual: np.ndarray, points: np.ndarray, k: int = 8) -> np.ndarray:
+    """``residual`` (S, 3) known at ``at`` (S, 3), carried to ``points`` (K, 3): inverse-distance
+    mean of the ``k`` nearest, times ``(1 - d / SKIN_LAYER_MM)^2`` of the nearest distance d."""
+    d, idx = cKDTree(at).query(points, k=k, distance_upper_bound=SKIN_LAYER_MM)
+    ok = np.isfinite(d)
+    w = np.where(ok, 1.0 / np.maximum(d, 1e-6), 0.0)
+    total = w.sum(axis=1)
+    near = total > 0
+    out = np.zeros_like(points)
+    safe_idx = np.where(ok, idx, 0)
+    out[near] = np.einsum("pk,pkd->pd", w[near], residual[safe_idx[near]]) / total[near, None]
+    fade = np.clip(1.0 - d[:, 0] / SKIN_LAYER_MM, 0.0, 1.0) ** 2
+    return out * fade[:, None]
+
+
+def _spline_moves(centres: np.ndarray, moves: np.ndarray, points: np.ndarray, chunk: int) -> np.ndarray:
+    """The thin-plate spline of ``moves`` (n, 3) at ``centres`` (n, 3), at ``points`` (K, 3)."""
+    spline = ThinPlateSpline(centres)
+    coeffs = spline.coefficients(moves)
+    return np.vstack([spline.kernel_block(points[a:a + chunk]) @ coeffs for a in range(0, len(points), chunk)]) if len(points) else np.zeros((0, 3))
+
+
+def individualize(std: StandardAnatomy, skin_mm: np.ndarray, skin_triangles: np.ndarray, joints_mm: dict[str, np.ndarray], *, n_controls: int = 1500, title: str = "",
+                  repair_sweeps: int = 40, quality_sweeps: int = 10, chunk: int = 20000) -> tuple[FEModel, IndividualReport]:
+    """The standard anatomy deformed into the body with MakeHuman skin ``skin_mm`` (13,380, 3)
+    (self-intersection free; triangles ``skin_triangles`` (T, 3)) and joint centres
+    ``joints_mm`` (mm, avatar frame).
+
+    :returns: the individual's model (standard topology, label table, joint-centre node sets)
+        and an :class:`IndividualReport`.
+    """
+    start = time.perf_counter()
+    src = np.asarray(std.nodes_mm)
+    corners = np.asarray(skin_triangles)[std.skin_triangle]  # (S, 3) MakeHuman vertices around each skin node
+    skin_move = np.einsum("sk,skd->sd", std.skin_bary, skin_mm[corners] - std.makehuman_skin_mm[corners])
+    skin_target = src[std.skin_nodes] + skin_move
+    skin_nodes = np.asarray(std.skin_nodes)
+    joint_nodes = np.asarray(std.joint_nodes)
+    joint_src = np.array([std.joints_mm[k] for k in range(len(std.joint_names))])
+    joint_dst = np.array([joints_mm[name] for name in std.joint_names])
+
+    # pass 1: a spline from the skin and the joint centres places the bones provisionally
+    picked = skin_nodes[farthest_points(src[skin_nodes], n_controls)]
+    final = np.full(src.shape, np.nan)
+    final[skin_nodes] = skin_target
+    final[joint_nodes] = joint_dst
+    labels = np.asarray(std.labels)
+    tets = np.asarray(std.tets)
+    pieces = _bone_pieces(tets, labels, std.bone_labels, len(src))
+    in_bone = np.unique(np.concatenate(pieces)) if pieces else np.zeros(0, np.int64)
+    provisional = np.full(src.shape, np.nan)
+    centres = np.vstack([src[picked], joint_src])
+    provisional[in_bone] = src[in_bone] + _spline_moves(centres, np.vstack([final[picked] - src[picked], joint_dst - joint_src]), src[in_bone], chunk)
+
+    # bones: the affine map that best fits the provisional positions, through their joint nodes
+    bone_node = np.zeros(len(src), bool)
+    weight = np.ones(len(src))
+    weight[joint_nodes] = 1e3
+    joint_tree = cKDTree(joint_src)
+    for nodes in pieces:
+        bone_node[nodes] = True
+        if nodes.size < MIN_MAPPED_NODES:  # too few nodes to carry a map of their own
+            final[nodes] = provisional[nodes]
+            continue
+        # the joint centres at the bone's ends (within JOINT_REACH_MM) pin its map as well
+        near = np.unique(np.concatenate(joint_tree.query_ball_point(src[nodes], JOINT_REACH_MM))).astype(np.int64)
+        fit = _affine_fit(np.vstack([src[nodes], joint_src[near]]), np.vstack([provisional[nodes], joint_dst[near]]),
+                          np.concatenate([weight[nodes], np.full(near.size, 1e3)]))
+        final[nodes] = np.column_stack([src[nodes], np.ones(nodes.size)]) @ fit
+    final[skin_nodes] = skin_target  # a bone touching the skin does not move it
+    final[joint_nodes] = joint_dst
+
+    # pass 2: the soft tissue follows a spline from the skin, the bone surfaces and the joints
+    # (the report's hybrid: soft tissue morphed from skin and bone nodes)
+    soft_tet = ~np.isin(labels, std.bone_labels)
+    bone_surface = np.flatnonzero(bone_node & np.isin(np.arange(len(src)), tets[soft_tet]))
+    controls = np.unique(np.concatenate([picked, bone_surface[farthest_points(src[bone_surface], n_controls // 2)] if bone_surface.size else [],
+                                         joint_nodes])).astype(np.int64)
+    free = np.flatnonzero(np.isnan(final[:, 0]))
+    at = np.concatenate([free, skin_nodes])
+    moved = src[at] + _spline_moves(src[controls], final[controls] - src[controls], src[at], chunk)
+    final[free] = moved[: free.size]
+    # the spline matches the skin only at its controls: carry what it misses at every skin node
+    # (toes, lips, folds) into the layer below the skin, fading out over SKIN_LAYER_MM
+    final[free] += _fade_in(src[skin_nodes], skin_target - moved[free.size:], src[free])
+    out = final
+    n_centres = len(controls)
+
+    model = std.model(out, title=title)
+    inverted_before = int(np.sum(scaled_jacobians(out, model.tets) <= 0.0))
+    # repair, in two stages: untangle inverted elements, letting skin and bone-surface nodes
+    # slide along their surfaces where they must (toes that crowd on the target skin, a foot
+    # bone close to the sole), then improve poor elements with skin and bones fixed. Joint
+    # nodes never move.
+    fixed = np.zeros(len(src), bool)
+    fixed[joint_nodes] = True
+    normals = interface_normals(model, materials=mesher_regions(model.labels))
+    normals[fixed] = 0.0
+    if inverted_before:
+        untangled = improve_quality(model, fixed, threshold=1e-3, sweeps=repair_sweeps, normals=normals, n_random=8)
+        model = model.with_nodes(untangled.nodes_mm)
+        if untangled.below_after:  # last resort where surfaces crease: every node but the joints may move freely
+            model = model.with_nodes(untangle(model, fixed))
+    fixed |= bone_node
+    fixed[skin_nodes] = True
+    normals[fixed] = 0.0
+    repaired = improve_quality(model, fixed, sweeps=quality_sweeps, normals=normals, n_random=8)
+    model = model.with_nodes(repaired.nodes_mm)
+    q = assess(model)
+    report = IndividualReport(n_centres, inverted_before, q.n_inverted, q.share_sj_below_threshold, q.min_dihedral_deg, time.perf_counter() - start)
+    log.info("individualized %s: %d controls, inverted %d -> %d, %.2f%% below SJ 0.2, %.1f s", title or "body", report.n_controls,
+             inverted_before, q.n_inverted, 100 * q.share_sj_below_threshold, report.seconds)
+    return model, report

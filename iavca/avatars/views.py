@@ -1,0 +1,55 @@
+"""Headless pictures of an avatar (``iavca avatar show``): skin from the front and the side, the
+bones and organs from the front (soft tissue hidden), and a sagittal cut-away, every tissue
+coloured by label (colours in ``tissues.toml``; bones and organs without one get a palette)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..model import FEModel
+from ..render import Panel, render_panels
+from .anatomy import tissue_table
+
+_BONE_PALETTE = ("#efe6c8", "#e3d3a3", "#d9c9a0", "#f5efdc", "#cbb98d", "#e8dcb5")
+_ORGAN_PALETTE = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#17becf", "#bcbd22", "#7f7f7f")
+
+
+def label_colours(model: FEModel) -> dict[int, str]:
+    """Label -> colour for the labels present in ``model``."""
+    table = {int(k): v for k, v in tissue_table()["labels"].items()}
+    out = {}
+    bones = organs = 0
+    for label in model.label_ids.tolist():
+        entry = table.get(label, {})
+        if "color" in entry:
+            out[label] = entry["color"]
+        elif entry.get("kind") == "bone":
+            out[label] = _BONE_PALETTE[bones % len(_BONE_PALETTE)]
+            bones += 1
+        else:
+            out[label] = _ORGAN_PALETTE[organs % len(_ORGAN_PALETTE)]
+            organs += 1
+    return out
+
+
+def soft_labels(model: FEModel) -> tuple[int, ...]:
+    table = {int(k): v for k, v in tissue_table()["labels"].items()}
+    return tuple(label for label in model.label_ids.tolist() if table.get(label, {}).get("kind") == "soft")
+
+
+def render_avatar(model: FEModel, path: str | Path, *, title: str = "", overwrite: bool = False) -> Path:
+    """Four panels into the PNG ``path``: skin front, skin side (from the left), bones and
+    organs from the front, and the sagittal cut-away (the body's right half, seen from the left)."""
+    colours = label_colours(model)
+    skin = np.zeros(model.n_elements, int)
+    name = f"{title}: " if title else ""
+    panels = [
+        Panel(f"{name}skin, front", model, skin, {0: "#e0ac8f"}, view_vector=(0, 0, 1), edges=False),
+        Panel(f"{name}skin, left side", model, skin, {0: "#e0ac8f"}, view_vector=(1, 0, 0), edges=False),
+        Panel(f"{name}bones and organs, front", model, model.labels, colours, hidden=soft_labels(model), view_vector=(0, 0, 1), edges=False),
+        Panel(f"{name}sagittal cut-away", model, model.labels, colours, clip_normal=(1.0, 0.0, 0.0), clip_origin_mm=(0.0, 0.0, 0.0),
+              view_vector=(1, 0, 0), edges=False),
+    ]
+    return render_panels(panels, path, columns=4, panel_size=(420, 720), overwrite=overwrite, link_views=False)

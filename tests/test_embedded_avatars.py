@@ -1,0 +1,109 @@
+"""The shipped standard anatomy (both resolutions) and individual avatars made from it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from iavca.avatars import anatomy
+from iavca.avatars.bodies import joint_centres, make_surface, preset
+from iavca.avatars.make import cache_dir, make
+from iavca.avatars.makehuman import MakeHumanAssets
+from iavca.avatars.store import JOINT_SET_PREFIX, load
+from iavca.cli import main
+from iavca.errors import UnknownNameError
+from iavca.quality import assess
+
+
+@pytest.fixture(scope="module")
+def small_std():
+    return load("small")
+
+
+@pytest.fixture(scope="module")
+def female_small(tmp_path_factory):
+    mp = pytest.MonkeyPatch()
+    mp.setenv("IAVCA_CACHE_DIR", str(tmp_path_factory.mktemp("cache")))
+    model = make("female_small", resolution="small")
+    yield model
+    mp.undo()
+
+
+@pytest.mark.parametrize("resolution, lo, hi, share", [("small", 5_000, 15_000, 0.08), ("standard", 150_000, 180_000, 0.02)])
+def test_standard_anatomy_sizes_labels_and_quality(resolution, lo, hi, share):
+    std = load(resolution)
+    model = std.model()
+    assert lo <= model.n_nodes <= hi
+    names = set(model.label_names.values())
+    assert len(names) >= 40
+    assert {"Skull", "Femur_L", "Tibia_Fibula_R", "Intervertebral_disc", "Vertebrae", "Ribs", "Pelvis", "Brain", "Lung_L", "Liver", "Skin",
+            "Subcutaneous_fat", "Muscle"} <= names
+    q = assess(model)
+    assert q.n_inverted == 0
+    assert q.share_sj_below_threshold <= share
+    assert std.meta["rebuild"] == f"iavca avatar build-standard --resolution {resolution}"
+
+
+def test_skin_embedding_reproduces_the_standard_skin(small_std):
+    corners = MakeHumanAssets().skin_triangles[small_std.skin_triangle]
+    on_skin = np.einsum("sk,skd->sd", small_std.skin_bary, small_std.makehuman_skin_mm[corners])
+    gap = np.linalg.norm(on_skin - small_std.nodes_mm[small_std.skin_nodes], axis=1)
+    assert np.median(gap) < 1.0  # the coarse skin lies on the MakeHuman skin
+    assert np.array_equal(np.sort(small_std.skin_nodes), small_std.model().boundary_nodes)
+
+
+def test_joint_centre_nodes(small_std):
+    model = small_std.model()
+    sets = {ns.title[len(JOINT_SET_PREFIX):]: ns.nodes for ns in model.node_sets}
+    assert {"hip_l", "knee_r", "ankle_l", "shoulder_r", "L5_S1", "C0_C1"} <= set(sets)
+    at = {name: model.nodes_mm[nodes[0]] for name, nodes in sets.items()}
+    for k, name in enumerate(small_std.joint_names):
+        if not name.startswith("subtalar"):  # the coarse skin leaves these two outside: nearest node
+            assert np.allclose(at[name], small_std.joints_mm[k])
+
+
+def test_individual_keeps_correspondence_quality_and_joints(female_small, small_std):
+    assert np.array_equal(female_small.tets, small_std.tets)
+    assert np.array_equal(female_small.labels, small_std.labels)
+    q = assess(female_small)
+    assert q.n_inverted == 0
+    assets = MakeHumanAssets()
+    surface = make_surface(preset("female_small"), assets)
+    target = joint_centres(surface, assets)
+    sets = {ns.title[len(JOINT_SET_PREFIX):]: ns.nodes[0] for ns in female_small.node_sets}
+    for name in ("hip_l", "knee_r", "shoulder_l", "L5_S1"):
+        assert np.allclose(female_small.nodes_mm[sets[name]], target[name], atol=1e-9)
+    stature = np.ptp(female_small.nodes_mm[:, 1])
+    assert stature == pytest.approx(1520.0, abs=25.0)  # a coarse skin on a 1.52 m body
+
+
+def test_individuals_are_cached(female_small, monkeypatch):
+    files = list(cache_dir().glob("female_small_small_*.npz"))
+    assert len(files) == 1
+    again = make("female_small", resolution="small")
+    assert np.array_equal(again.nodes_mm, female_small.nodes_mm)
+
+
+def test_unknown_preset_and_resolution():
+    with pytest.raises(UnknownNameError):
+        make("giant", resolution="small")
+    with pytest.raises(UnknownNameError):
+        from iavca.avatars.standard import resolution
+
+        resolution("huge")
+
+
+def test_cli_make_and_show(female_small, tmp_path, capsys):
+    out = tmp_path / "a.vtu"
+    assert main(["avatar", "make", "--preset", "female_small", "--resolution", "small", "-o", str(out)]) == 0
+    assert out.is_file() and "inverted 0" in capsys.readouterr().out
+    png = tmp_path / "views.png"
+    assert main(["avatar", "show", str(out), "-o", str(png)]) == 0
+    assert png.stat().st_size > 10_000
+    assert main(["avatar", "make", "--preset", "nobody", "--resolution", "small", "-o", str(tmp_path / "b.vtu")]) == 1
+    assert "nobody" in capsys.readouterr().err
+
+
+def test_mesher_region_labels_undo_the_depth_split():
+    labels = np.array([1, 2, 3, 10, 54])
+    assert anatomy.mesher_regions(labels).tolist() == [3, 3, 3, 10, 54]
