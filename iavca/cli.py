@@ -99,10 +99,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_convert)
 
     from .avatars.cli import add_parser as add_avatar
+    from .segment_cli import add_parser as add_segment
     from .skeleton.cli import add_parser as add_skeleton
 
     add_skeleton(sub)
     add_avatar(sub)
+    add_segment(sub)
     return parser
 
 

@@ -41,6 +41,7 @@ class Panel:
     hidden: tuple[int, ...] = field(default=())  # groups left out (e.g. skin, for a cut-away)
     view_vector: Sequence[float] | None = None  # where the camera is, seen from the model (y stays up); else `view`
     edges: bool = True  # draw element edges
+    zoom: float = 1.0  # camera zoom after fitting the view to the model
 
 
 def _plotter(pv, n_panels: int, columns: int, panel_size: tuple[int, int]):
@@ -100,6 +101,8 @@ def render_panels(
         else:
             getattr(plotter, f"view_{view}")()
         plotter.reset_camera()
+        if panel.zoom != 1.0:
+            plotter.camera.zoom(panel.zoom)
     if link_views:
         plotter.link_views()
     return _save(plotter, path, overwrite)

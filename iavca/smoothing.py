@@ -220,10 +220,15 @@ def improve_quality(model: FEModel, fixed: np.ndarray, *, threshold: float = 0.2
     return result
 
 
+#: The farthest :func:`untangle` moves a node, in mean edge lengths of its star.
+MAX_UNTANGLE_STEP = 0.5
+
+
 def untangle(model: FEModel, fixed: np.ndarray, *, rounds: int = 10, threshold: float = 1e-3) -> np.ndarray:
     """Last-resort untangling of the few elements left inverted: each free node of an element
     below ``threshold`` in turn goes where the worst scaled Jacobian of its elements is largest
-    (Nelder-Mead from its position, Gauss-Seidel over the nodes). Returns (N, 3) positions."""
+    (Nelder-Mead from its position, at most ``MAX_UNTANGLE_STEP`` star edges away; Gauss-Seidel
+    over the nodes). Returns (N, 3) positions."""
     from scipy.optimize import minimize
 
     nodes = model.nodes_mm.copy()
@@ -242,6 +247,8 @@ def untangle(model: FEModel, fixed: np.ndarray, *, rounds: int = 10, threshold: 
             scale = float(np.linalg.norm(corners - nodes[node], axis=2).mean())
 
             def worst(x: np.ndarray) -> float:
+                if np.linalg.norm(x) > MAX_UNTANGLE_STEP:  # stay within the node's star
+                    return 2.0
                 corners[slot] = nodes[node] + x * scale
                 return -float(_sj_from_corners(np.transpose(corners, (1, 0, 2))).min())
 

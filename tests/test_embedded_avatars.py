@@ -12,7 +12,7 @@ from iavca.avatars.makehuman import MakeHumanAssets
 from iavca.avatars.store import JOINT_SET_PREFIX, load
 from iavca.cli import main
 from iavca.errors import UnknownNameError
-from iavca.quality import assess
+from iavca.quality import assess, signed_volumes
 
 
 @pytest.fixture(scope="module")
@@ -75,6 +75,9 @@ def test_individual_keeps_correspondence_quality_and_joints(female_small, small_
         assert np.allclose(female_small.nodes_mm[sets[name]], target[name], atol=1e-9)
     stature = np.ptp(female_small.nodes_mm[:, 1])
     assert stature == pytest.approx(1520.0, abs=25.0)  # a coarse skin on a 1.52 m body
+    volume_l = signed_volumes(female_small.nodes_mm, female_small.tets).sum() / 1e6
+    assert volume_l == pytest.approx(50.0 / 1.01, rel=0.10)
+    assert np.abs(female_small.nodes_mm).max() < 2000.0
 
 
 def test_individuals_are_cached(female_small, monkeypatch):

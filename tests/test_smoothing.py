@@ -2,7 +2,7 @@ import numpy as np
 
 from iavca import FEModel
 from iavca.quality import scaled_jacobians
-from iavca.smoothing import improve_quality, interface_nodes
+from iavca.smoothing import MAX_UNTANGLE_STEP, improve_quality, interface_nodes, interface_normals, untangle
 
 from conftest import block_mesh, make_model
 
@@ -29,3 +29,29 @@ def test_interface_nodes_are_boundary_and_label_interfaces():
     labels_per_node = [set(model.labels[model.node_elements.of(i)].tolist()) for i in range(model.n_nodes)]
     mixed = np.array([len(s) > 1 for s in labels_per_node])
     assert np.array_equal(fixed, mixed | np.isin(np.arange(model.n_nodes), model.boundary_nodes))
+
+
+def test_untangle_frees_an_inverted_node_within_its_star():
+    xyz, tets = block_mesh(4, spacing=10.0)
+    centre = np.flatnonzero(np.all(xyz == 20.0, axis=1))[0]
+    xyz = xyz.copy()
+    xyz[centre] += np.array([12.0, -11.0, 3.0])  # pushed through its neighbours: inverted tets
+    model = FEModel.from_arrays(xyz, tets)
+    assert scaled_jacobians(model.nodes_mm, model.tets).min() < 0
+    fixed = interface_nodes(model)
+    nodes = untangle(model, fixed)
+    assert scaled_jacobians(nodes, model.tets).min() > 0
+    assert np.array_equal(nodes[fixed], model.nodes_mm[fixed])
+    assert np.linalg.norm(nodes[centre] - xyz[centre]) < 4 * 10.0 * MAX_UNTANGLE_STEP
+
+
+def test_interface_normals_slide_on_one_interface_only():
+    model = make_model(4)
+    normals = interface_normals(model)
+    interior = np.setdiff1d(np.arange(model.n_nodes), np.flatnonzero(interface_nodes(model)))
+    assert np.all(normals[interior] == 0.0)
+    on = np.flatnonzero(np.isfinite(normals).all(axis=1) & (np.abs(normals).sum(axis=1) > 0))
+    assert on.size and np.allclose(np.linalg.norm(normals[on], axis=1), 1.0)
+    assert np.isnan(normals).any()  # where the skin meets the fat/bone interface
+    merged = interface_normals(model, materials=np.ones(model.n_elements, int))
+    assert not np.isnan(merged[np.setdiff1d(np.arange(model.n_nodes), model.boundary_nodes)]).any()

@@ -56,13 +56,17 @@ class Structure:
     shape: Tube | Ellipsoid
     parent: str | None = None
 
-    def shrunk(self, factor: float) -> Structure:
+    def shrunk(self, factor: float, *, ends: tuple[bool, bool] = (True, True)) -> Structure:
+        """Smaller by ``factor``: an ellipsoid on every axis; a tube thinner and, if straight,
+        with the ``ends`` (start, end) chosen drawn in a little too."""
         s = self.shape
-        if isinstance(s, Tube):  # thinner; a straight tube also has its ends drawn in a little
-            if len(s.points) != 2:
+        if isinstance(s, Tube):
+            if len(s.points) != 2 or not any(ends):
                 return replace(self, shape=Tube(s.points, s.radius * factor))
             middle = s.points.mean(axis=0)
-            return replace(self, shape=Tube(middle + (s.points - middle) * (0.5 + 0.5 * factor), s.radius * factor))
+            drawn = middle + (s.points - middle) * (0.5 + 0.5 * factor)
+            points = np.where(np.array(ends)[:, None], drawn, s.points)
+            return replace(self, shape=Tube(points, s.radius * factor))
         return replace(self, shape=Ellipsoid(s.centre, s.semi_axes * factor, s.axes))
 
     def seed(self, children: list[Structure] = ()) -> np.ndarray:
@@ -211,6 +215,15 @@ def place(joints: dict[str, np.ndarray], heads: dict[str, np.ndarray], skin: np.
     return out
 
 
+def _ends_hit(shape: Tube | Ellipsoid, points: np.ndarray) -> tuple[bool, bool]:
+    """Which round end caps of a tube (start, end) any of ``points`` lie on."""
+    if not isinstance(shape, Tube):
+        return (True, True)
+    a, b = shape.points[0], shape.points[1]
+    c, d = shape.points[-2], shape.points[-1]
+    return bool(np.any((points - a) @ (b - a) < 0)), bool(np.any((points - d) @ (d - c) > 0))
+
+
 def _size(shape: Tube | Ellipsoid) -> float:
     """A rough volume, to shrink the smaller of two crossing structures."""
     if isinstance(shape, Ellipsoid):
@@ -242,7 +255,9 @@ def fit(structures: list[Structure], skin_v: np.ndarray, skin_f: np.ndarray, *, 
                 log.debug("round %d: %s is %.1f mm from the skin", _, s.name, -d.max())
                 if pv.PolyData(s.seed()[None]).compute_implicit_distance(skin)["implicit_distance"][0] > -CLEARANCE_MM:
                     raise AnatomyError(f"{s.name} is placed outside the skin (its centre {np.round(s.seed(), 1).tolist()} mm)")
-                current[k] = s.shrunk(0.9)
+                # a bone end is a joint's geometry (femoral condyles, distal tibia): a tube that
+                # comes too close to the skin along its shaft only gets thinner
+                current[k] = s.shrunk(0.9, ends=_ends_hit(s.shape, v[d > -CLEARANCE_MM]))
                 for c, child in enumerate(current):  # what lies inside shrinks with it
                     if child.parent == s.name:
                         current[c] = child.shrunk(0.9)

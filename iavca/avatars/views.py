@@ -46,10 +46,10 @@ def render_avatar(model: FEModel, path: str | Path, *, title: str = "", overwrit
     skin = np.zeros(model.n_elements, int)
     name = f"{title}: " if title else ""
     panels = [
-        Panel(f"{name}skin, front", model, skin, {0: "#e0ac8f"}, view_vector=(0, 0, 1), edges=False),
-        Panel(f"{name}skin, left side", model, skin, {0: "#e0ac8f"}, view_vector=(1, 0, 0), edges=False),
-        Panel(f"{name}bones and organs, front", model, model.labels, colours, hidden=soft_labels(model), view_vector=(0, 0, 1), edges=False),
+        Panel(f"{name}skin, front", model, skin, {0: "#e0ac8f"}, view_vector=(0, 0, 1), edges=False, zoom=1.7),
+        Panel(f"{name}skin, left side", model, skin, {0: "#e0ac8f"}, view_vector=(1, 0, 0), edges=False, zoom=1.7),
+        Panel(f"{name}bones and organs, front", model, model.labels, colours, hidden=soft_labels(model), view_vector=(0, 0, 1), edges=False, zoom=1.7),
         Panel(f"{name}sagittal cut-away", model, model.labels, colours, clip_normal=(1.0, 0.0, 0.0), clip_origin_mm=(0.0, 0.0, 0.0),
-              view_vector=(1, 0, 0), edges=False),
+              view_vector=(1, 0, 0), edges=False, zoom=1.7),
     ]
     return render_panels(panels, path, columns=4, panel_size=(420, 720), overwrite=overwrite, link_views=False)

@@ -1,0 +1,288 @@
+"""Re-segmentation into repositioning parts (the report's Figure 7) from ``skeletons/parts.toml``.
+
+:func:`segment` labels every element of an avatar with a part, from its tissue label (bones)
+or its position relative to the joint centres (soft tissue), and builds the
+:class:`~iavca.segmentation.Segmentation` the deformers use: which body each node follows,
+which nodes are rigid bone, and the joint transition regions with their bounds.
+
+Soft tissue goes to the nearest body group (trunk, legs, arms: distance to the group's axis
+over its radius); the trunk is cut at the spinal levels, a limb at its joint planes (normal to
+the mean of the two segments' axes). Elements within a band around a limb joint's plane form
+its transition region. Nodes shared by bone and soft tissue are bone nodes.
+
+Everything is a function of the avatar's joint centres and labels, so it applies to any avatar
+with those: the embedded ones (same result by correspondence) and foreign labelled meshes
+(with a label-name map, :func:`rename_labels`).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from types import MappingProxyType
+
+import numpy as np
+
+from .data import package_toml
+from .errors import InputError
+from .model import FEModel
+from .segmentation import Segmentation, TransitionRegion
+
+log = logging.getLogger(__name__)
+
+
+def rules() -> dict:
+    """The shipped rules, ``skeletons/parts.toml``."""
+    return package_toml("iavca.skeletons", "parts.toml")
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def _polyline_distance(points: np.ndarray, line: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(distance (K,), arc position (K,)) of each point from/along the polyline ``line``."""
+    best = np.full(len(points), np.inf)
+    arc = np.zeros(len(points))
+    start = 0.0
+    for a, b in zip(line[:-1], line[1:]):
+        d = b - a
+        length = float(np.linalg.norm(d))
+        t = np.clip((points - a) @ d / (length**2), 0.0, 1.0)
+        dist = np.linalg.norm(points - (a + t[:, None] * d), axis=1)
+        closer = dist < best
+        best[closer] = dist[closer]
+        arc[closer] = start + t[closer] * length
+        start += length
+    return best, arc
+
+
+@dataclass(frozen=True, eq=False)
+class Parts:
+    """The re-segmentation of one avatar.
+
+    :param element_part: (M,) part index of each element (into ``names``).
+    :param names: part names.
+    :param part_body: part name -> skeleton body (bone and segment parts; "spine" parts list
+        their bodies per node in the segmentation).
+    :param segmentation: node roles and transition regions for the deformers.
+    """
+
+    element_part: np.ndarray
+    names: tuple[str, ...]
+    part_kind: MappingProxyType
+    segmentation: Segmentation
+
+    def counts(self) -> dict[str, int]:
+        n = np.bincount(self.element_part, minlength=len(self.names))
+        return {name: int(n[k]) for k, name in enumerate(self.names)}
+
+
+def _tip(joints: dict[str, np.ndarray], limb: dict) -> np.ndarray:
+    tip = limb["tip"]
+    last = joints[tip["joint"]]
+    before = joints[limb["joints"][-1]] if limb["joints"][-1] != tip["joint"] else joints[limb["joints"][-2]]
+    return last + _unit(last - before) * float(tip.get("beyond_mm", 0.0))
+
+
+def segment(model: FEModel, joints_mm: dict[str, np.ndarray], *, rules_table: dict | None = None, tissue_kinds: dict[str, str] | None = None) -> Parts:
+    """Parts and segmentation of ``model`` with joint centres ``joints_mm`` (avatar names, mm).
+
+    :param tissue_kinds: label name -> "bone", "soft" or "organ" (default: the embedded
+        avatars' ``tissues.toml``).
+    """
+    table = rules_table or rules()
+    if tissue_kinds is None:
+        from .avatars.anatomy import tissue_table
+
+        tissue_kinds = {v["name"]: v["kind"] for v in tissue_table()["labels"].values()}
+    missing = [j for limb in table["limbs"].values() for j in limb["joints"]] + list(table["spine"]["levels"])
+    missing = sorted({j for j in missing if j not in joints_mm})
+    if missing:
+        raise InputError("joint centres missing for the re-segmentation", field="joint centres", expected=", ".join(missing), actual="absent")
+    joints = {k: np.asarray(v, float) for k, v in joints_mm.items()}
+    names_of_label = {int(k): v for k, v in model.label_names.items()}
+    unknown = sorted({names_of_label.get(int(l), str(l)) for l in model.label_ids} - set(tissue_kinds))
+    if unknown:
+        raise InputError("labels without a tissue kind (map them with a label-name map)", field="labels", expected="names of tissues.toml",
+                         actual=", ".join(unknown))
+    label_kind = {int(l): tissue_kinds[names_of_label[int(l)]] for l in model.label_ids}
+    is_bone_element = np.isin(model.labels, [l for l, k in label_kind.items() if k == "bone"])
+    centroids = model.nodes_mm[model.tets].mean(axis=1)
+
+    names: list[str] = []
+    kind: dict[str, str] = {}
+
+    def index(name: str, what: str) -> int:
+        if name not in names:
+            names.append(name)
+            kind[name] = what
+        return names.index(name)
+
+    element_part = np.full(model.n_elements, -1, np.int64)
+    bone_body = table["bones"]
+    for label in model.label_ids.tolist():
+        name = names_of_label[label]
+        if label_kind[label] == "bone":
+            if name not in bone_body:
+                raise InputError("bone label without a body in parts.toml", field=name, expected="a [bones] entry", actual="none")
+            element_part[model.labels == label] = index(name, "bone")
+
+    # soft tissue: nearest group, then trunk levels or limb segments
+    soft = np.flatnonzero(~is_bone_element)
+    pts = centroids[soft]
+    spine = table["spine"]
+    levels = np.array([joints[j] for j in spine["levels"]])
+    hips = 0.5 * (joints["hip_l"] + joints["hip_r"])
+    top = levels[-1] + _unit(levels[-1] - levels[-2]) * 220.0
+    trunk_line = np.vstack([hips, levels, top])
+    groups = table["groups"]
+    score = {"trunk": _polyline_distance(pts, trunk_line)[0] / groups["trunk"]["radius_mm"]}
+    lines = {}
+    for gname, limb in table["limbs"].items():
+        lines[gname] = np.vstack([[joints[j] for j in limb["joints"]], [_tip(joints, limb)]])
+        score[gname] = _polyline_distance(pts, lines[gname])[0] / groups[gname]["radius_mm"]
+    group_names = list(score)
+    nearest = np.argmin(np.vstack([score[g] for g in group_names]), axis=0)
+
+    regions: list[TransitionRegion] = []
+    region_part: list[int] = []
+    # trunk: cut by a plane through each spinal level, normal to the spine there (tilted
+    # towards anterior, +z, by the level's `tilt_deg`: the head takes the chin)
+    in_trunk = nearest == group_names.index("trunk")
+    tilt = spine.get("tilt_deg", {})
+    beyond = {}
+    for k, name in enumerate(spine["levels"]):
+        axis = _unit(trunk_line[k + 2] - trunk_line[k])  # the spine's direction at the level
+        t = np.radians(float(tilt.get(name, 0.0)))
+        normal = _unit(np.cos(t) * axis + np.sin(t) * _unit(np.array([0.0, 0.0, 1.0]) - axis[2] * axis))
+        beyond[name] = (pts - levels[k]) @ normal > 0
+    for pname, rule in table["trunk"].items():
+        inside = in_trunk.copy()
+        if "between" in rule:
+            inside &= beyond[rule["between"][0]] & ~beyond[rule["between"][1]]
+        if "above" in rule:
+            inside &= beyond[rule["above"]]
+        if "below" in rule:
+            inside &= ~beyond[rule["below"]]
+        element_part[soft[inside]] = index(pname, "soft")
+    _, arc = _polyline_distance(pts, trunk_line)
+    level_arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(trunk_line, axis=0), axis=1))])[1:-1]
+    at = dict(zip(spine["levels"], level_arc))
+    # limbs: segments between joint planes, and transition bands around each joint
+    half = table["half_width_mm"]
+    for gname, limb in table["limbs"].items():
+        js = [joints[j] for j in limb["joints"]]
+        line = lines[gname]
+        seg_axes = _unit(np.diff(line, axis=0))
+        member = nearest == group_names.index(gname)
+        segment_of = np.zeros(len(pts), np.int64)
+        for k in range(1, len(js)):
+            normal = _unit(seg_axes[k - 1] + seg_axes[k])
+            segment_of += ((pts - js[k]) @ normal > 0).astype(np.int64)
+        for k, (pname, _body) in enumerate(limb["segments"]):
+            element_part[soft[member & (segment_of == k)]] = index(pname, "soft")
+        for k, rname in enumerate(limb["regions"]):
+            normal = seg_axes[0] if k == 0 else _unit(seg_axes[k - 1] + seg_axes[k])
+            w = float(half[rname.split("_")[0]])
+            s = (pts - js[k]) @ normal
+            near_limb = score[gname] < 1.5 if k == 0 else member
+            band = near_limb & (np.abs(s) < w) & (member | (k == 0))
+            if k == 0:  # the root band takes trunk elements on the limb's side too
+                band = (np.abs(s) < w) & (member | (in_trunk & (score[gname] < 1.5)))
+            element_part[soft[band]] = index(rname, "region")
+            parent = limb["root"]["body"] if k == 0 else limb["segments"][k - 1][1]
+            child = limb["segments"][k][1]
+            side = gname.split("_")[-1]
+            regions.append(TransitionRegion(rname if rname.endswith(f"_{side}") else f"{rname}_{side}", parent, child, js[k], normal, -w, w))
+            region_part.append(index(rname, "region"))
+    if np.any(element_part < 0):
+        bad = int(np.sum(element_part < 0))
+        raise InputError(f"{bad} elements got no part (check the joint centres)", field="parts", expected="every element in one part", actual=f"{bad} left")
+    seg = _segmentation(model, element_part, names, kind, table, joints, regions, region_part, is_bone_element, trunk_line, at)
+    log.info("re-segmentation: %d parts, %d transition regions", len(names), len(regions))
+    return Parts(element_part.astype(np.int32), tuple(names), MappingProxyType(kind), seg)
+
+
+def _part_bodies(table: dict) -> dict[str, str]:
+    out = dict(table["bones"])
+    out.update({p: r["body"] for p, r in table["trunk"].items()})
+    for limb in table["limbs"].values():
+        out.update({p: b for p, b in limb["segments"]})
+    return out
+
+
+def _spine_body(points: np.ndarray, table: dict, trunk_line: np.ndarray, at: dict) -> np.ndarray:
+    """Body name of each point by its arc position along the spine."""
+    spine = table["spine"]
+    _, arc = _polyline_distance(points, trunk_line)
+    edges = np.array([at[j] for j in spine["levels"]])
+    k = np.searchsorted(edges, arc, side="right")  # 0 below the first level
+    bodies = [spine["below"], *spine["bodies"], spine["above"]]
+    return np.array(bodies, dtype=object)[k]
+
+
+def _segmentation(model, element_part, names, kind, table, joints, regions, region_part, is_bone_element, trunk_line, at) -> Segmentation:
+    bodies = _part_bodies(table)
+    # the body each element follows: its part's, the spine by height, a region its parent's
+    element_body = np.empty(model.n_elements, dtype=object)
+    centroids = model.nodes_mm[model.tets].mean(axis=1)
+    for p, name in enumerate(names):
+        mask = element_part == p
+        if name not in bodies:  # a transition region: its nodes follow the region
+            continue
+        body = bodies[name]
+        element_body[mask] = _spine_body(centroids[mask], table, trunk_line, at) if body == "spine" else body
+    segments = sorted({b for b in element_body if b is not None} | {r.parent for r in regions} | {r.child for r in regions})
+    seg_index = {b: k for k, b in enumerate(segments)}
+    node_is_bone = np.zeros(model.n_nodes, bool)
+    node_is_bone[np.unique(model.tets[is_bone_element])] = True
+    node_segment = np.full(model.n_nodes, -1, np.int64)
+    node_region = np.full(model.n_nodes, -1, np.int64)
+    # soft nodes first, then region nodes, bone nodes last (a node shared by bone and soft
+    # tissue is a bone node)
+    soft_el = np.flatnonzero(~is_bone_element & np.array([b is not None for b in element_body]))
+    flat = model.tets[soft_el].ravel()
+    node_segment[flat] = np.repeat([seg_index[b] for b in element_body[soft_el]], 4)
+    # region nodes: soft nodes of a region's elements (the region whose joint is nearest if two)
+    for k, (r, p) in enumerate(zip(regions, region_part)):
+        el = np.flatnonzero(element_part == p)
+        if sum(q == p for q in region_part) > 1:  # two regions share the part (Hip): split by side
+            side = 1.0 if r.name.endswith("_L") else -1.0
+            el = el[np.sign(centroids[el, 0] - 0.5 * (joints["hip_l"][0] + joints["hip_r"][0])) == side]
+        nodes = np.unique(model.tets[el])
+        node_region[nodes] = k
+        node_segment[nodes] = seg_index[r.parent]
+    bone_el = np.flatnonzero(is_bone_element)
+    flat = model.tets[bone_el].ravel()
+    node_segment[flat] = np.repeat([seg_index[b] for b in element_body[bone_el]], 4)
+    node_region[node_is_bone] = -1
+    if np.any(node_segment < 0):
+        raise InputError("nodes without a body after re-segmentation", field="nodes", expected="every node used by an element",
+                         actual=f"{int(np.sum(node_segment < 0))} unused nodes")
+    part_names = {k: n for k, n in enumerate(names)}
+    return Segmentation(tuple(segments), node_segment, node_is_bone, node_region, tuple(regions), element_part.astype(np.int32), part_names)
+
+
+def rename_labels(model: FEModel, mapping: dict[str, str]) -> FEModel:
+    """``model`` with its label names translated by ``mapping`` (foreign name -> the embedded
+    avatars' tissue name, e.g. ``"FEMUR_LEFT" = "Femur_L"``); names not in it are kept."""
+    from dataclasses import replace
+
+    return replace(model, label_names={int(k): mapping.get(v, v) for k, v in model.label_names.items()})
+
+
+def read_label_map(path) -> dict[str, str]:
+    """A label-name map file: TOML ``[labels]`` table of foreign name -> tissue name."""
+    import tomllib
+    from pathlib import Path
+
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise InputError(f"cannot read the label map ({exc})", path=path) from None
+    table = data.get("labels")
+    if not isinstance(table, dict) or not all(isinstance(v, str) for v in table.values()):
+        raise InputError("bad label map", path=path, field="labels", expected="a [labels] table of name = tissue name", actual=str(type(table).__name__))
+    return dict(table)

@@ -1,0 +1,117 @@
+"""Re-segmentation into repositioning parts and joint centres from bone geometry."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from iavca import FEModel
+from iavca.avatars.store import load
+from iavca.cli import main
+from iavca.io import read_model
+from iavca.joint_centres import joint_centres_from_bones, sphere_fit
+from iavca.parts import rename_labels, segment
+
+MULTI_PIECE = {"Vertebrae", "Intervertebral_disc"}  # one piece per spinal level, each its own body
+
+
+@pytest.fixture(scope="module")
+def small():
+    std = load("small")
+    return std, std.model(), dict(zip(std.joint_names, std.joints_mm))
+
+
+@pytest.fixture(scope="module")
+def parts(small):
+    _, model, joints = small
+    return segment(model, joints)
+
+
+def _components(tets: np.ndarray, n: int) -> int:
+    rows = np.repeat(tets[:, :1], 3, axis=1).ravel()
+    graph = coo_matrix((np.ones(rows.size), (rows, tets[:, 1:].ravel())), shape=(n, n))
+    _, comp = connected_components(graph, directed=False)
+    return len(np.unique(comp[np.unique(tets)]))
+
+
+def test_the_figure_7_parts(parts):
+    names = set(parts.names)
+    for side in "LR":
+        for p in ("Clavicle", "Scapula", "Humerus", "Radius_Ulna", "Hand_bones", "Femur", "Tibia_Fibula", "Patella", "Foot_bones", "UpperArm",
+                  "LowerArm", "Hand", "UpperLeg", "LowerLeg", "Foot", "Shoulder", "Elbow", "Wrist", "Knee", "Ankle"):
+            assert f"{p}_{side}" in names
+    assert {"Intervertebral_disc", "Mandible", "Skull", "Teeth", "Vertebrae", "Ribs", "Pelvis", "Head", "Neck", "Chest", "Abdomen", "Hip"} <= names
+    assert len(names) == 52
+    counts = parts.counts()
+    assert all(c > 0 for c in counts.values())
+    assert sum(counts.values()) == len(parts.element_part)
+
+
+def test_invariants(small, parts):
+    _, model, _ = small
+    seg = parts.segmentation
+    bone_parts = [k for k, n in enumerate(parts.names) if parts.part_kind[n] == "bone"]
+    bone_nodes = np.unique(model.tets[np.isin(parts.element_part, bone_parts)])
+    assert seg.node_is_bone[bone_nodes].all() and seg.node_is_bone.sum() == bone_nodes.size
+    assert not np.any(seg.node_is_bone & (seg.node_region >= 0))
+    for k in bone_parts:  # one rigid body per bone part (per piece for the spine)
+        name = parts.names[k]
+        nodes = np.unique(model.tets[parts.element_part == k])
+        if name not in MULTI_PIECE:
+            assert _components(model.tets[parts.element_part == k], model.n_nodes) == 1, name
+            assert len(np.unique(seg.node_segment[nodes])) == 1, name
+    assert _components(model.tets[parts.element_part == parts.names.index("Vertebrae")], model.n_nodes) == 24
+    regions = {r.name: r for r in seg.regions}
+    assert set(regions) == {f"{j}_{s}" for j in ("Hip", "Knee", "Ankle", "Shoulder", "Elbow", "Wrist") for s in "LR"}
+    knee = regions["Knee_L"]
+    assert (knee.parent, knee.child) == ("femur_l", "tibia_l") and knee.lower_mm < 0 < knee.upper_mm
+    w = seg.skinning_weights(model.nodes_mm)[1]
+    assert np.allclose(w.sum(axis=1), 1.0) and w.min() >= 0.0
+
+
+def test_joint_centres_from_bones_within_5_mm(small):
+    std, model, truth = small
+    found, nearest = joint_centres_from_bones(model)
+    assert set(found) == set(truth)
+    errors = {k: float(np.linalg.norm(found[k] - truth[k])) for k in truth}
+    assert max(errors.values()) <= 5.0, errors
+    assert all(np.linalg.norm(model.nodes_mm[nearest[k]] - found[k]) < 20.0 for k in found)
+
+
+def test_sphere_fit_is_exact_on_a_sphere():
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(50, 3))
+    pts = np.array([1.0, -2.0, 3.0]) + 7.5 * d / np.linalg.norm(d, axis=1, keepdims=True)
+    centre, radius = sphere_fit(pts)
+    assert np.allclose(centre, [1.0, -2.0, 3.0]) and radius == pytest.approx(7.5)
+
+
+def test_foreign_mesh_renumbered_without_correspondence(small, parts, tmp_path):
+    """A relabelled, renumbered mesh with no joint-centre nodes: joint centres from its bones,
+    label names through a map file, and (almost) the same parts element by element."""
+    _, model, _ = small
+    rng = np.random.default_rng(1)
+    node_perm = rng.permutation(model.n_nodes)  # new index -> old index
+    new_of_old = np.empty_like(node_perm)
+    new_of_old[node_perm] = np.arange(model.n_nodes)
+    elem_perm = rng.permutation(model.n_elements)
+    foreign_names = {k: f"TISSUE_{v.upper()}" for k, v in model.label_names.items()}
+    foreign = FEModel.from_arrays(model.nodes_mm[node_perm], new_of_old[model.tets[elem_perm]], model.labels[elem_perm] + 100,
+                                  label_names={k + 100: v for k, v in foreign_names.items()})
+    map_file = tmp_path / "labels.toml"
+    map_file.write_text("[labels]\n" + "".join(f'"{v}" = "{model.label_names[k]}"\n' for k, v in foreign_names.items()))
+    foreign_file = tmp_path / "foreign.vtu"
+    from iavca.io import write_model
+
+    write_model(foreign, foreign_file)
+    out = tmp_path / "parts.k"
+    assert main(["segment", str(foreign_file), "--label-map", str(map_file), "-o", str(out)]) == 0
+    deck = read_model(out)
+    assert len(deck.label_names) == 52
+    got = np.array([deck.label_names[int(p)] for p in deck.labels])
+    want = np.array(parts.names)[parts.element_part][elem_perm]
+    assert np.mean(got == want) > 0.97
+    renamed = rename_labels(foreign, {v: model.label_names[k] for k, v in foreign_names.items()})
+    assert set(renamed.label_names.values()) == set(model.label_names.values())
