@@ -23,6 +23,13 @@ bench: install
 	$(BIN)/python bench/bench_figure9.py
 	$(BIN)/python bench/bench_deformers.py
 	$(BIN)/python bench/bench_skeleton.py
+	$(BIN)/python bench/bench_avatars.py
+	$(BIN)/python bench/bench_parts.py
+
+# The report's case studies on the default avatar (male_average, standard resolution): the
+# five named poses, with every output of `iavca repose` in demo/.
+demo: install
+	$(BIN)/iavca repose preset:male_average --pose standing --pose walking --pose running --pose sitting --pose squatting -o demo
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -18,6 +18,7 @@ import numpy as np
 from iavca.avatars.bodies import BodySpec, BODY_DENSITY_KG_PER_L, preset, presets
 from iavca.avatars.make import make_individual
 from iavca.avatars.store import load
+from iavca.errors import InputError
 from iavca.quality import assess, signed_volumes
 
 
@@ -56,19 +57,28 @@ def print_rows(rows: list[dict]) -> None:
               f"{100 * r['below']:.2f} % | {r['min_dihedral']:.2f} | {r['seconds']:.1f} |")
 
 
-def random_specs(n: int, seed: int = 1) -> list[BodySpec]:
+def random_specs(seed: int = 1):
+    """Random adults (seeded): sex, age 18-70, stature, BMI 18.5-32, muscle 0.2-0.9."""
     rng = np.random.default_rng(seed)
-    out = []
-    while len(out) < n:
+    while True:
         sex = str(rng.choice(["male", "female"]))
         height = float(rng.uniform(1.50, 1.95) if sex == "male" else rng.uniform(1.45, 1.85))
         bmi = float(rng.uniform(18.5, 32.0))
+        yield BodySpec(sex=sex, age_years=round(float(rng.uniform(18, 70)), 1), height_m=round(height, 3), mass_kg=round(bmi * height**2, 1),
+                       muscle=round(float(rng.uniform(0.2, 0.9)), 2))
+
+
+def sweep_rows(n: int, resolution: str) -> tuple[list[dict], list[BodySpec]]:
+    """Rows of the first ``n`` random bodies MakeHuman can reach, and the ones it cannot."""
+    rows, unreachable = [], []
+    for spec in random_specs():
+        if len(rows) == n:
+            break
         try:
-            out.append(BodySpec(sex=sex, age_years=float(rng.uniform(18, 70)), height_m=round(height, 3), mass_kg=round(bmi * height**2, 1),
-                                muscle=float(rng.uniform(0.2, 0.9))))
-        except Exception:  # noqa: BLE001 - out-of-range draws are redrawn
-            continue
-    return out
+            rows.append(row(f"body{len(rows):02d} ({spec.sex[0]}, {spec.height_m:.2f} m, {spec.mass_kg:.0f} kg)", spec, resolution, None))
+        except InputError:
+            unreachable.append(spec)
+    return rows, unreachable
 
 
 def main() -> None:
@@ -78,20 +88,22 @@ def main() -> None:
     parser.add_argument("--sweep-resolution", default="standard")
     parser.add_argument("--png", help="directory for a PNG of every preset")
     parser.add_argument("--volumes", action="store_true", help="print per-label volumes of each preset")
+    parser.add_argument("--no-presets", dest="presets", action="store_false", help="only the sweep")
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING)
     resolutions = ["small", "standard"] if args.resolution == "both" else [args.resolution]
-    rows = [row(name, preset(name), res, args.png) for res in resolutions for name in presets()]
-    print_rows(rows)
-    if args.volumes:
+    rows = [row(name, preset(name), res, args.png) for res in resolutions for name in presets()] if args.presets else []
+    if rows:
+        print_rows(rows)
+    if args.volumes and rows:
         names = sorted({k for r in rows for k in r["named"]})
         print("\n| label | " + " | ".join(f"{r['name']} {r['resolution']}" for r in rows) + " |")
         print("|---|" + "---|" * len(rows))
         for n in names:
             print(f"| {n} | " + " | ".join(f"{r['named'].get(n, 0.0):.3f}" for r in rows) + " |")
     if args.sweep:
-        sweep = [row(f"body{k:02d}", spec, args.sweep_resolution, None) for k, spec in enumerate(random_specs(args.sweep))]
-        print(f"\nSweep of {len(sweep)} random parametric bodies at {args.sweep_resolution}:")
+        sweep, unreachable = sweep_rows(args.sweep, args.sweep_resolution)
+        print(f"\nSweep of {len(sweep)} random parametric bodies at {args.sweep_resolution} ({len(unreachable)} draws MakeHuman cannot reach, skipped):")
         print_rows(sweep)
         worst = max(sweep, key=lambda r: (r["inverted"], r["below"]))
         print(f"\nworst: inverted {max(r['inverted'] for r in sweep)}, SJ < 0.2 {100 * max(r['below'] for r in sweep):.2f} %, "

@@ -22,7 +22,7 @@ from iavca.avatars.bodies import joint_centres, make_surface, preset, presets
 from iavca.avatars.make import make
 from iavca.avatars.makehuman import MakeHumanAssets
 from iavca.joint_centres import joint_centres_from_bones
-from iavca.parts import segment
+from iavca.parts import parts_for
 from iavca.segment_cli import render_parts
 
 
@@ -46,7 +46,7 @@ def main() -> None:
         truth = joint_centres(make_surface(preset(name), assets), assets)
         start = time.perf_counter()
         found, _ = joint_centres_from_bones(model)
-        parts = segment(model, found)
+        parts = parts_for(model, found)
         seconds = time.perf_counter() - start
         errors[name] = {k: float(np.linalg.norm(found[k] - truth[k])) for k in truth}
         counts = parts.counts()

@@ -99,12 +99,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_convert)
 
     from .avatars.cli import add_parser as add_avatar
+    from .repose_cli import add_parser as add_repose
     from .segment_cli import add_parser as add_segment
     from .skeleton.cli import add_parser as add_skeleton
 
     add_skeleton(sub)
     add_avatar(sub)
     add_segment(sub)
+    add_repose(sub)
     return parser
 
 

@@ -72,6 +72,7 @@ class Parts:
     names: tuple[str, ...]
     part_kind: MappingProxyType
     segmentation: Segmentation
+    element_region: np.ndarray  # (M,) index of the transition band each element lies in, or -1
 
     def counts(self) -> dict[str, int]:
         n = np.bincount(self.element_part, minlength=len(self.names))
@@ -85,8 +86,13 @@ def _tip(joints: dict[str, np.ndarray], limb: dict) -> np.ndarray:
     return last + _unit(last - before) * float(tip.get("beyond_mm", 0.0))
 
 
-def segment(model: FEModel, joints_mm: dict[str, np.ndarray], *, rules_table: dict | None = None, tissue_kinds: dict[str, str] | None = None) -> Parts:
+def segment(model: FEModel, joints_mm: dict[str, np.ndarray], *, rules_table: dict | None = None, tissue_kinds: dict[str, str] | None = None,
+            like: Parts | None = None) -> Parts:
     """Parts and segmentation of ``model`` with joint centres ``joints_mm`` (avatar names, mm).
+
+    :param like: the parts of a model with the same elements (the standard anatomy, for an
+        embedded avatar): its element parts are carried over by correspondence; the transition
+        regions' planes still come from this model's joint centres.
 
     :param tissue_kinds: label name -> "bone", "soft" or "organ" (default: the embedded
         avatars' ``tissues.toml``).
@@ -147,6 +153,7 @@ def segment(model: FEModel, joints_mm: dict[str, np.ndarray], *, rules_table: di
 
     regions: list[TransitionRegion] = []
     region_part: list[int] = []
+    element_region = np.full(model.n_elements, -1, np.int64)  # the band each element lies in
     # trunk: cut by a plane through each spinal level, normal to the spine there (tilted
     # towards anterior, +z, by the level's `tilt_deg`: the head takes the chin)
     in_trunk = nearest == group_names.index("trunk")
@@ -191,6 +198,7 @@ def segment(model: FEModel, joints_mm: dict[str, np.ndarray], *, rules_table: di
             if k == 0:  # the root band takes trunk elements on the limb's side too
                 band = (np.abs(s) < w) & (member | (in_trunk & (score[gname] < 1.5)))
             element_part[soft[band]] = index(rname, "region")
+            element_region[soft[band]] = len(regions)
             parent = limb["root"]["body"] if k == 0 else limb["segments"][k - 1][1]
             child = limb["segments"][k][1]
             side = gname.split("_")[-1]
@@ -199,9 +207,14 @@ def segment(model: FEModel, joints_mm: dict[str, np.ndarray], *, rules_table: di
     if np.any(element_part < 0):
         bad = int(np.sum(element_part < 0))
         raise InputError(f"{bad} elements got no part (check the joint centres)", field="parts", expected="every element in one part", actual=f"{bad} left")
-    seg = _segmentation(model, element_part, names, kind, table, joints, regions, region_part, is_bone_element, trunk_line, at)
+    if like is not None:
+        if like.element_part.shape != element_part.shape or like.names != tuple(names):
+            raise InputError("parts carried by correspondence need a model with the same elements and labels", field="like",
+                             expected=f"{len(element_part)} elements, parts {len(names)}", actual=f"{len(like.element_part)} elements, {len(like.names)} parts")
+        element_part, element_region = np.array(like.element_part, np.int64), np.array(like.element_region, np.int64)
+    seg = _segmentation(model, element_part, element_region, names, table, regions, is_bone_element, trunk_line, at)
     log.info("re-segmentation: %d parts, %d transition regions", len(names), len(regions))
-    return Parts(element_part.astype(np.int32), tuple(names), MappingProxyType(kind), seg)
+    return Parts(element_part.astype(np.int32), tuple(names), MappingProxyType(kind), seg, element_region.astype(np.int32))
 
 
 def _part_bodies(table: dict) -> dict[str, str]:
@@ -222,7 +235,7 @@ def _spine_body(points: np.ndarray, table: dict, trunk_line: np.ndarray, at: dic
     return np.array(bodies, dtype=object)[k]
 
 
-def _segmentation(model, element_part, names, kind, table, joints, regions, region_part, is_bone_element, trunk_line, at) -> Segmentation:
+def _segmentation(model, element_part, element_region, names, table, regions, is_bone_element, trunk_line, at) -> Segmentation:
     bodies = _part_bodies(table)
     # the body each element follows: its part's, the spine by height, a region its parent's
     element_body = np.empty(model.n_elements, dtype=object)
@@ -244,13 +257,9 @@ def _segmentation(model, element_part, names, kind, table, joints, regions, regi
     soft_el = np.flatnonzero(~is_bone_element & np.array([b is not None for b in element_body]))
     flat = model.tets[soft_el].ravel()
     node_segment[flat] = np.repeat([seg_index[b] for b in element_body[soft_el]], 4)
-    # region nodes: soft nodes of a region's elements (the region whose joint is nearest if two)
-    for k, (r, p) in enumerate(zip(regions, region_part)):
-        el = np.flatnonzero(element_part == p)
-        if sum(q == p for q in region_part) > 1:  # two regions share the part (Hip): split by side
-            side = 1.0 if r.name.endswith("_L") else -1.0
-            el = el[np.sign(centroids[el, 0] - 0.5 * (joints["hip_l"][0] + joints["hip_r"][0])) == side]
-        nodes = np.unique(model.tets[el])
+    # region nodes: the soft nodes of the elements in a region's band
+    for k, r in enumerate(regions):
+        nodes = np.unique(model.tets[element_region == k])
         node_region[nodes] = k
         node_segment[nodes] = seg_index[r.parent]
     bone_el = np.flatnonzero(is_bone_element)
@@ -286,3 +295,25 @@ def read_label_map(path) -> dict[str, str]:
     if not isinstance(table, dict) or not all(isinstance(v, str) for v in table.values()):
         raise InputError("bad label map", path=path, field="labels", expected="a [labels] table of name = tissue name", actual=str(type(table).__name__))
     return dict(table)
+
+
+def standard_parts(resolution: str) -> Parts:
+    """The parts of the shipped standard anatomy at ``resolution`` (from its own joint centres)."""
+    from .avatars.store import load
+
+    std = load(resolution)
+    return segment(std.model(), dict(zip(std.joint_names, std.joints_mm)))
+
+
+def parts_for(model: FEModel, joints_mm: dict[str, np.ndarray]) -> Parts:
+    """Parts of ``model``: carried from the standard anatomy by correspondence when ``model``
+    has its elements (an embedded avatar), else by the geometric rules."""
+    from .avatars.store import data_path, load
+    from .avatars.standard import resolutions
+
+    for name in resolutions():
+        if data_path(name).is_file():
+            std = load(name)
+            if std.tets.shape == model.tets.shape and np.array_equal(std.tets, model.tets):
+                return segment(model, joints_mm, like=standard_parts(name))
+    return segment(model, joints_mm)

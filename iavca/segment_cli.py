@@ -66,13 +66,13 @@ def render_parts(model, parts, path, *, title: str = "", overwrite: bool = False
 def cmd_segment(args: argparse.Namespace) -> int:
     from .io import write_model
     from .model import FEModel
-    from .parts import read_label_map, rename_labels, segment
+    from .parts import parts_for, read_label_map, rename_labels
 
     model = load_avatar(args.avatar, args.resolution)
     if args.label_map:
         model = rename_labels(model, read_label_map(args.label_map))
     joints, origin = avatar_joints(model)
-    parts = segment(model, joints)
+    parts = parts_for(model, joints)
     deck = FEModel.from_arrays(model.nodes_mm, model.tets, parts.element_part + 1, node_ids=model.node_ids, element_ids=model.element_ids,
                                label_names={k + 1: n for k, n in enumerate(parts.names)}, title=f"iavca repositioning parts of {Path(args.avatar).name}")
     written = write_model(deck, args.output, args.output_format, overwrite=args.overwrite)

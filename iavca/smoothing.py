@@ -226,9 +226,10 @@ MAX_UNTANGLE_STEP = 0.5
 
 def untangle(model: FEModel, fixed: np.ndarray, *, rounds: int = 10, threshold: float = 1e-3) -> np.ndarray:
     """Last-resort untangling of the few elements left inverted: each free node of an element
-    below ``threshold`` in turn goes where the worst scaled Jacobian of its elements is largest
-    (Nelder-Mead from its position, at most ``MAX_UNTANGLE_STEP`` star edges away; Gauss-Seidel
-    over the nodes). Returns (N, 3) positions."""
+    below ``threshold`` in turn goes where its elements fall least below ``threshold`` (summed,
+    plus the worst: the count of inverted elements cannot grow by a move that fixes one badly);
+    Nelder-Mead from its position, at most ``MAX_UNTANGLE_STEP`` star edges away, Gauss-Seidel
+    over the nodes. Returns (N, 3) positions."""
     from scipy.optimize import minimize
 
     nodes = model.nodes_mm.copy()
@@ -246,15 +247,18 @@ def untangle(model: FEModel, fixed: np.ndarray, *, rounds: int = 10, threshold: 
             slot = tets[star] == node
             scale = float(np.linalg.norm(corners - nodes[node], axis=2).mean())
 
-            def worst(x: np.ndarray) -> float:
+            def violation(x: np.ndarray) -> float:
+                """How far the star's elements fall below ``threshold`` (summed), plus how far
+                its worst one does: 0 once all are valid."""
                 if np.linalg.norm(x) > MAX_UNTANGLE_STEP:  # stay within the node's star
-                    return 2.0
+                    return np.inf
                 corners[slot] = nodes[node] + x * scale
-                return -float(_sj_from_corners(np.transpose(corners, (1, 0, 2))).min())
+                short = np.maximum(threshold - _sj_from_corners(np.transpose(corners, (1, 0, 2))), 0.0)
+                return float(short.sum() + short.max())
 
-            before = worst(np.zeros(3))
-            found = minimize(worst, np.zeros(3), method="Nelder-Mead", options={"xatol": 1e-4, "fatol": 1e-6, "maxiter": 300,
-                                                                              "initial_simplex": np.vstack([np.zeros(3), 0.2 * np.eye(3)])})
+            before = violation(np.zeros(3))
+            found = minimize(violation, np.zeros(3), method="Nelder-Mead", options={"xatol": 1e-4, "fatol": 1e-7, "maxiter": 300,
+                                                                                  "initial_simplex": np.vstack([np.zeros(3), 0.2 * np.eye(3)])})
             if found.fun < before - 1e-9:
                 nodes[node] = nodes[node] + found.x * scale
     return nodes

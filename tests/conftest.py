@@ -40,3 +40,14 @@ def make_model(n: int = 3, *, jitter: float = 0.0, first_node_id: int = 101, fir
 @pytest.fixture
 def model() -> FEModel:
     return make_model(3, jitter=0.1)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def avatar_cache(tmp_path_factory):
+    """Made avatars are cached in one temporary directory for the whole session (never in the
+    user's cache)."""
+    mp = pytest.MonkeyPatch()
+    path = tmp_path_factory.mktemp("avatar-cache")
+    mp.setenv("IAVCA_CACHE_DIR", str(path))
+    yield path
+    mp.undo()

@@ -21,12 +21,8 @@ def small_std():
 
 
 @pytest.fixture(scope="module")
-def female_small(tmp_path_factory):
-    mp = pytest.MonkeyPatch()
-    mp.setenv("IAVCA_CACHE_DIR", str(tmp_path_factory.mktemp("cache")))
-    model = make("female_small", resolution="small")
-    yield model
-    mp.undo()
+def female_small():
+    return make("female_small", resolution="small")
 
 
 @pytest.mark.parametrize("resolution, lo, hi, share", [("small", 5_000, 15_000, 0.08), ("standard", 150_000, 180_000, 0.02)])

@@ -115,3 +115,15 @@ def test_foreign_mesh_renumbered_without_correspondence(small, parts, tmp_path):
     assert np.mean(got == want) > 0.97
     renamed = rename_labels(foreign, {v: model.label_names[k] for k, v in foreign_names.items()})
     assert set(renamed.label_names.values()) == set(model.label_names.values())
+
+
+def test_embedded_avatars_carry_the_standard_parts(small, parts):
+    from iavca.avatars.make import make
+    from iavca.parts import parts_for
+    from iavca.segment_cli import avatar_joints
+
+    avatar = make("female_small", resolution="small")
+    carried = parts_for(avatar, avatar_joints(avatar)[0])
+    assert np.array_equal(carried.element_part, parts.element_part)
+    knee = {r.name: r for r in carried.segmentation.regions}["Knee_L"]
+    assert not np.allclose(knee.origin_mm, {r.name: r for r in parts.segmentation.regions}["Knee_L"].origin_mm)

@@ -1,0 +1,118 @@
+"""End-to-end repositioning (the report's Figure 6): avatar -> scaled skeleton -> poses ->
+deformed models, each through the quality gate.
+
+:func:`prepare` does everything that depends on the avatar only, once: joint centres (its
+``joint_centre:`` node sets, else its bone geometry), re-segmentation (:mod:`iavca.parts`),
+the template skeleton scaled to it (joint centres and mass) and posed in its rest posture,
+the pose mapper and the fitted deformer. :meth:`Repositioner.pose` then maps one set of
+coordinate values (an OpenSim pose) to node positions and a :class:`FrameResult`.
+
+Quality gate: a frame with inverted elements is repaired by moving soft-tissue nodes only
+(bones and skin fixed; :func:`iavca.smoothing.improve_quality`, then
+:func:`iavca.smoothing.untangle`); what cannot be repaired stays counted in the result, and
+the caller decides (the CLI exits non-zero in ``--strict`` mode and says so loudly).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .model import FEModel
+from .parts import Parts, parts_for
+from .pose_quality import PoseQuality, assess_pose
+from .posemap import PoseMapper
+from .quality import scaled_jacobians
+from .smoothing import improve_quality, untangle
+
+log = logging.getLogger(__name__)
+
+BODY_DENSITY_KG_PER_L = 1.01
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    """One repositioned frame: node positions (N, 3) mm, its quality after the gate, how many
+    elements were inverted before repair, and the time it took (s)."""
+
+    name: str
+    nodes_mm: np.ndarray
+    quality: PoseQuality
+    inverted_before_repair: int
+    seconds: float
+
+
+@dataclass(frozen=True, eq=False)
+class Repositioner:
+    """Everything fitted to one avatar; :meth:`pose` repositions it."""
+
+    model: FEModel
+    parts: Parts
+    joints_mm: dict
+    skeleton: object  # iavca.skeleton.model.Skeleton, scaled to the avatar
+    osim_path: Path
+    rest_values: dict
+    mapper: PoseMapper
+    deformer: object
+    deformer_name: str
+
+    def pose(self, values_si: dict, name: str = "", *, repair: bool = True) -> FrameResult:
+        """Reposition to model coordinate values (SI units, as :meth:`Skeleton.resolve`)."""
+        start = time.perf_counter()
+        posed = self.skeleton.forward_kinematics(values_si)
+        transforms = self.mapper.map(posed).transforms
+        nodes = self.deformer.deform(transforms)
+        inverted = int(np.sum(scaled_jacobians(nodes, self.model.tets) <= 0.0))
+        if inverted and repair:
+            nodes = repair_frame(self.model.with_nodes(nodes), self.parts)
+        quality = assess_pose(self.model, nodes, self.parts.segmentation, transforms)
+        if quality.n_inverted:
+            log.warning("%s: %d inverted elements remain after repair", name or "frame", quality.n_inverted)
+        return FrameResult(name, nodes, quality, inverted, time.perf_counter() - start)
+
+
+def repair_frame(posed: FEModel, parts: Parts) -> np.ndarray:
+    """Untangle a deformed frame: soft-tissue nodes move, bone and skin nodes stay."""
+    fixed = parts.segmentation.node_is_bone.copy()
+    fixed[posed.boundary_nodes] = True
+    smoothed = improve_quality(posed, fixed, threshold=1e-3, sweeps=30, n_random=8)
+    nodes = smoothed.nodes_mm
+    if smoothed.below_after:
+        nodes = untangle(posed.with_nodes(nodes), fixed)
+    return nodes
+
+
+def avatar_mass_kg(model: FEModel) -> float:
+    """Mass from the enclosed volume at the whole-body density (1.01 kg/L)."""
+    return float(model.volumes_mm3.sum() / 1e6 * BODY_DENSITY_KG_PER_L)
+
+
+def prepare(model: FEModel, workdir: str | Path, *, deformer: str = "lbs+rbf", mass_kg: float | None = None, osim: str | Path | None = None,
+            joints_mm: dict | None = None) -> Repositioner:
+    """Fit everything to ``model``; the scaled skeleton is written into ``workdir``."""
+    from .plugins import create_deformer
+    from .segment_cli import avatar_joints
+    from .skeleton.model import Skeleton
+    from .skeleton.rest import estimate_rest_pose
+    from .skeleton.scale import scale_skeleton
+
+    workdir = Path(workdir)
+    joints = joints_mm if joints_mm is not None else avatar_joints(model)[0]
+    parts = parts_for(model, joints)
+    rest_deg = estimate_rest_pose(joints)
+    if osim is None:
+        osim = workdir / "skeleton.osim"
+        mass = mass_kg if mass_kg is not None else avatar_mass_kg(model)
+        result = scale_skeleton(joints, mass, osim, rest_pose_deg=rest_deg, overwrite=True)
+        log.info("skeleton scaled to the avatar: %.1f kg, largest joint-centre error %.2e mm", mass, result.max_error_mm)
+    skeleton = Skeleton(osim)
+    resolved, rest_poses = skeleton.pose(rest_deg, degrees=True)
+    mapper = PoseMapper(rest_poses, skeleton.joint_child)
+    start = time.perf_counter()
+    fitted = create_deformer(deformer).fit(model, parts.segmentation, None)
+    log.info("deformer %s fitted in %.1f s", deformer, time.perf_counter() - start)
+    return Repositioner(model, parts, joints, skeleton, Path(osim), dict(resolved.values), mapper, fitted, deformer)

@@ -1,0 +1,144 @@
+"""``iavca repose AVATAR (--pose NAME | --motion FILE.mot) -o OUTDIR``: the end-to-end pipeline.
+
+Writes into OUTDIR: ``skeleton.osim`` (the template scaled to the avatar), per named pose
+``<pose>.vtu`` (``--k``: also the LS-DYNA split deck ``<pose>/<pose>.k``), ``<pose>.png`` and
+``<pose>.mot`` (the coordinate values actually applied, after maps and clamping, for the
+OpenSim GUI); for a motion ``<motion>.xdmf`` + ``.h5`` (one topology, one float32 geometry per
+frame) and ``<motion>.mot``; and ``quality.json`` with one record per pose or frame.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+
+log = logging.getLogger(__name__)
+
+QUALITY_COLUMNS = ("inverted", "repaired_from", "SJ<0.2 %", "SJ p1", "min dihedral", "soft vol %", "rigidity mm", "soft in bone", "s")
+
+
+def _row(name: str, fr) -> list[str]:
+    q = fr.quality
+    return [name, str(q.n_inverted), str(fr.inverted_before_repair), f"{100 * q.share_sj_below_threshold:.2f}", f"{q.scaled_jacobian_p1:.3f}",
+            f"{q.min_dihedral_deg:.2f}", f"{100 * q.soft_volume_change:+.2f}", f"{q.bone_rigidity_error_mm:.1e}", str(q.soft_nodes_inside_bone),
+            f"{fr.seconds:.2f}"]
+
+
+def format_table(rows: list[list[str]]) -> str:
+    head = ["pose/frame", *QUALITY_COLUMNS]
+    widths = [max(len(r[k]) for r in [head, *rows]) for k in range(len(head))]
+    return "\n".join("  ".join(c.rjust(w) for c, w in zip(r, widths)) for r in [head, *rows])
+
+
+def _applied_mot(path: Path, skeleton, times, resolved) -> None:
+    from .skeleton.motion import write_motion
+
+    names = list(skeleton.coordinates)
+    values = np.array([[skeleton.info(n).from_si(r.values[n]) for n in names] for r in resolved])
+    write_motion(path, times, names, values, in_degrees=True, name="iavca applied", overwrite=True)
+
+
+def _frames(skeleton, args):
+    """[(name, times, resolved frames)] for the named poses or the motion."""
+    from .skeleton.cli import named_poses
+    from .skeleton.model import resolve_motion
+    from .skeleton.motion import apply_map, load_map, read_motion
+
+    out = []
+    if args.motion:
+        motion = read_motion(args.motion)
+        if args.map:
+            motion = apply_map(motion, load_map(args.map))
+        motion = motion.window(start_s=args.start, end_s=args.end, stride=args.stride)
+        out.append((Path(args.motion).stem, list(motion.times_s), resolve_motion(skeleton, motion, strict=args.strict_ranges), True))
+    poses = named_poses()
+    for name in args.pose or []:
+        if name not in poses:
+            from .errors import UnknownNameError
+
+            raise UnknownNameError("pose", name, poses)
+        frames = resolve_motion(skeleton, read_motion(poses[name]))
+        k = len(frames) // 2  # a motion shipped as a named pose: its middle frame
+        out.append((name, [0.0], [frames[k]], False))
+    return out
+
+
+def cmd_repose(args: argparse.Namespace) -> int:
+    from rich.progress import Progress
+
+    from .io import write_model
+    from .io.xdmf_series import write_series
+    from .pipeline import prepare
+    from .segment_cli import load_avatar
+
+    if not args.pose and not args.motion:
+        raise InputError("say what to repose to", field="--pose/--motion", expected="a named pose or a .mot file", actual="neither")
+    start = time.perf_counter()
+    out = Path(args.output)
+    out.mkdir(parents=True, exist_ok=True)
+    model = load_avatar(args.avatar, args.resolution)
+    rep = prepare(model, out, deformer=args.deformer, osim=args.osim)
+    records, rows, failed = [], [], []
+    for name, times, resolved, is_motion in _frames(rep.skeleton, args):
+        _applied_mot(out / f"{name}.mot", rep.skeleton, times, resolved)
+        results = []
+        with Progress(disable=args.quiet or len(resolved) == 1, transient=True) as bar:
+            task = bar.add_task(f"{name}", total=len(resolved))
+            for k, r in enumerate(resolved):
+                fr = rep.pose(r.values, name if not is_motion else f"{name}[{k}]")
+                results.append(fr)
+                bar.advance(task)
+        for k, fr in enumerate(results):
+            label = name if not is_motion else f"{name}[{k}] t={times[k]:.3f}"
+            rows.append(_row(label, fr))
+            records.append({"pose": name, "frame": k, "time_s": times[k], "inverted_before_repair": fr.inverted_before_repair, "seconds": fr.seconds,
+                            **fr.quality.to_dict()})
+            if fr.quality.n_inverted:
+                failed.append(label)
+        if is_motion:
+            write_series(out / f"{name}.xdmf", model.tets, model.labels, times, (fr.nodes_mm for fr in results), overwrite=True)
+        else:
+            posed = model.with_nodes(results[0].nodes_mm)
+            write_model(posed, out / f"{name}.vtu", overwrite=True)
+            if args.k:
+                write_model(posed, out / name / f"{name}.k", overwrite=True, split=True)
+            if not args.no_png:
+                from .avatars.views import render_avatar
+
+                render_avatar(posed, out / f"{name}.png", title=name, overwrite=True)
+    (out / "quality.json").write_text(json.dumps({"avatar": args.avatar, "deformer": args.deformer, "records": records}, indent=1))
+    if not args.quiet:
+        print(format_table(rows))
+        print(f"wrote {out} ({time.perf_counter() - start:.1f} s)")
+    if failed:
+        log.error("%d poses/frames still have inverted elements after repair: %s", len(failed), ", ".join(failed[:10]))
+        if args.strict:
+            return 2
+    return 0
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("repose", help="reposition an avatar to named poses or a motion (.mot)")
+    p.add_argument("avatar", help="preset:NAME or a labelled model file (with joint_centre: node sets, or bones to find them from)")
+    p.add_argument("--pose", action="append", help="a named pose: standing, walking, running, sitting, squatting (repeatable)")
+    p.add_argument("--motion", type=Path, help="an OpenSim .mot motion")
+    p.add_argument("--map", help="coordinate map for a motion of another model (shipped name, e.g. rajagopal, or a TOML file)")
+    p.add_argument("--stride", type=int, default=1)
+    p.add_argument("--start", type=float)
+    p.add_argument("--end", type=float)
+    p.add_argument("--deformer", default="lbs+rbf")
+    p.add_argument("--resolution", default="standard", help="for preset:NAME")
+    p.add_argument("--osim", type=Path, help="use this skeleton instead of scaling the template")
+    p.add_argument("--k", action="store_true", help="also write each pose as an LS-DYNA split deck")
+    p.add_argument("--no-png", action="store_true")
+    p.add_argument("--strict", action="store_true", help="exit non-zero when a frame keeps inverted elements")
+    p.add_argument("--strict-ranges", action="store_true", help="refuse motions outside the coordinate ranges instead of clamping")
+    p.add_argument("-o", "--output", type=Path, required=True)
+    p.set_defaults(func=cmd_repose)

@@ -1,0 +1,44 @@
+"""The end-to-end pipeline on a small embedded avatar: outputs, quality records, XDMF."""
+
+from __future__ import annotations
+
+import json
+
+import h5py
+import numpy as np
+from lxml import etree
+
+from iavca.avatars.store import load
+from iavca.cli import main
+from iavca.io import read_model
+from iavca.io.xdmf_series import write_series
+from iavca.skeleton.cli import named_poses
+
+
+def test_repose_writes_every_output(tmp_path, capsys):
+    out = tmp_path / "out"
+    rc = main(["repose", "preset:female_small", "--resolution", "small", "--pose", "standing", "--motion",
+               str(named_poses()["walking"]), "--end", "0.15", "--stride", "5", "--no-png", "-o", str(out)])
+    assert rc == 0  # frames with inverted elements are reported; only --strict fails the run
+    for name in ("skeleton.osim", "standing.vtu", "standing.mot", "walking.xdmf", "walking.h5", "walking.mot", "quality.json"):
+        assert (out / name).is_file(), name
+    records = json.loads((out / "quality.json").read_text())["records"]
+    assert [r["pose"] for r in records] == ["walking"] * 2 + ["standing"]
+    assert all(r["bone_rigidity_error_mm"] < 1e-6 for r in records)
+    posed = read_model(out / "standing.vtu")
+    assert posed.n_nodes == load("small").nodes_mm.shape[0]
+    table = capsys.readouterr().out
+    assert "standing" in table and "walking[1]" in table
+
+
+def test_xdmf_series_shares_topology_and_reads_back(tmp_path):
+    tets = np.array([[0, 1, 2, 3]])
+    frames = [np.eye(4, 3) + k for k in range(3)]
+    write_series(tmp_path / "m.xdmf", tets, np.array([7]), [0.0, 0.1, 0.2], iter(frames))
+    with h5py.File(tmp_path / "m.h5") as h5:  # an independent reader: h5py + lxml
+        assert h5["topology"].shape == (1, 4) and h5["geometry/2"].dtype == np.float32
+        assert np.allclose(h5["geometry/2"][:], frames[2])
+    doc = etree.parse(str(tmp_path / "m.xdmf"))
+    grids = doc.findall(".//Grid[@GridType='Uniform']")
+    assert [g.find("Time").get("Value") for g in grids] == ["0", "0.1", "0.2"]
+    assert grids[1].find("Topology").get("Reference") == "XML"
