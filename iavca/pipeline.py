@@ -27,11 +27,15 @@ from .parts import Parts, parts_for
 from .pose_quality import PoseQuality, assess_pose
 from .posemap import PoseMapper
 from .quality import scaled_jacobians
-from .smoothing import improve_quality, untangle
+from .smoothing import improve_quality, untangle_patches
 
 log = logging.getLogger(__name__)
 
 BODY_DENSITY_KG_PER_L = 1.01
+#: The repair moves no node farther than this many of its mean edge lengths.
+MAX_REPAIR_MOVE_EDGES = 1.0
+#: The per-node untangling (Nelder-Mead, ~15 ms a node) runs only for this few elements.
+MAX_UNTANGLED_ELEMENTS = 300
 
 
 @dataclass(frozen=True)
@@ -79,10 +83,12 @@ def repair_frame(posed: FEModel, parts: Parts) -> np.ndarray:
     """Untangle a deformed frame: soft-tissue nodes move, bone and skin nodes stay."""
     fixed = parts.segmentation.node_is_bone.copy()
     fixed[posed.boundary_nodes] = True
-    smoothed = improve_quality(posed, fixed, threshold=1e-3, sweeps=30, n_random=8)
+    smoothed = improve_quality(posed, fixed, threshold=1e-3, sweeps=30, n_random=8, max_move_edges=MAX_REPAIR_MOVE_EDGES)
     nodes = smoothed.nodes_mm
-    if smoothed.below_after:
-        nodes = untangle(posed.with_nodes(nodes), fixed)
+    if 0 < smoothed.below_after <= MAX_UNTANGLED_ELEMENTS:  # the per-node solver is for the last few
+        nodes = untangle_patches(posed.with_nodes(nodes), fixed, rounds=5)
+    elif smoothed.below_after:
+        log.warning("%d elements still inverted: too many for the per-node untangling (at most %d)", smoothed.below_after, MAX_UNTANGLED_ELEMENTS)
     return nodes
 
 

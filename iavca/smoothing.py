@@ -107,6 +107,16 @@ def interface_normals(model: FEModel, *, max_angle_deg: float = 35.0, materials:
     return out
 
 
+def mean_edge_lengths(model: FEModel) -> np.ndarray:
+    """(N,) mean length of the edges of the elements around each node (mm)."""
+    p = model.nodes_mm[model.tets]
+    pairs = [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)]
+    per_tet = np.mean([np.linalg.norm(p[:, a] - p[:, b], axis=1) for a, b in pairs], axis=0)
+    total = np.bincount(model.tets.ravel(), weights=np.repeat(per_tet, 4), minlength=model.n_nodes)
+    count = np.bincount(model.tets.ravel(), minlength=model.n_nodes)
+    return total / np.maximum(count, 1)
+
+
 def _star_min(nodes: np.ndarray, tets: np.ndarray, pair_node: np.ndarray, pair_tet: np.ndarray, position: np.ndarray) -> np.ndarray:
     """Scaled Jacobian of each (node, tet) pair with the node placed at ``position`` (P, 3)."""
     corners = nodes[tets[pair_tet]]  # (P, 4, 3)
@@ -152,7 +162,7 @@ def _trials(nodes, tets, sj, candidates, pair_node, pair_tet, starts, centroid, 
 
 
 def improve_quality(model: FEModel, fixed: np.ndarray, *, threshold: float = 0.2, sweeps: int = 10, relax: tuple[float, ...] = (1.0, 0.5, 0.25),
-                    normals: np.ndarray | None = None, n_random: int = 16, seed: int = 0) -> SmoothingResult:
+                    normals: np.ndarray | None = None, n_random: int = 16, seed: int = 0, max_move_edges: float | None = None) -> SmoothingResult:
     """Smooth the free nodes of elements with a scaled Jacobian below ``threshold``.
 
     :param fixed: (N,) bool, nodes that must not move.
@@ -160,8 +170,12 @@ def improve_quality(model: FEModel, fixed: np.ndarray, *, threshold: float = 0.2
     :param normals: (N, 3) from :func:`interface_normals`: nodes with a nonzero normal move only
         in the plane normal to it (they slide along their interface), NaN rows are fixed.
     :param n_random: random trial moves per node and sweep (``seed`` makes them repeatable).
+    :param max_move_edges: no node ends farther from where it started than this many of its
+        mean edge lengths (an inverted star "improves" by sending its node away: this stops it).
     """
     rng = np.random.default_rng(seed)
+    origin = model.nodes_mm
+    limit = None if max_move_edges is None else max_move_edges * mean_edge_lengths(model)
     if normals is not None:
         fixed = fixed | np.isnan(normals).any(axis=1)
         normals = np.nan_to_num(normals)
@@ -194,6 +208,8 @@ def improve_quality(model: FEModel, fixed: np.ndarray, *, threshold: float = 0.2
                 nrm = normals[candidates]
                 trial = nodes[candidates] + step - np.einsum("ij,ij->i", step, nrm)[:, None] * nrm
             q = np.minimum.reduceat(_star_min(nodes, tets, pair_node, pair_tet, np.repeat(trial, counts, axis=0)), starts)
+            if limit is not None:
+                q[np.linalg.norm(trial - origin[candidates], axis=1) > limit[candidates]] = -np.inf
             better = q > best_q + 1e-9
             best[better] = trial[better]
             best_q[better] = q[better]
@@ -262,3 +278,28 @@ def untangle(model: FEModel, fixed: np.ndarray, *, rounds: int = 10, threshold: 
             if found.fun < before - 1e-9:
                 nodes[node] = nodes[node] + found.x * scale
     return nodes
+
+
+def untangle_patches(model: FEModel, fixed: np.ndarray, *, rings: int = 2, iterations: int = 30, rounds: int = 10) -> np.ndarray:
+    """:func:`untangle`, and where elements stay inverted (a knot of nodes that must move
+    together), reset the free nodes within ``rings`` of them by umbrella (Laplacian) smoothing
+    with the patch's rim fixed, then untangle again. Returns (N, 3) positions."""
+    nodes = untangle(model, fixed, rounds=rounds)
+    bad = np.flatnonzero(scaled_jacobians(nodes, model.tets) <= 0.0)
+    if not bad.size:
+        return nodes
+    adj = model.node_elements
+    patch = np.unique(model.tets[bad])
+    for _ in range(rings):
+        patch = np.unique(model.tets[adj.of_many(patch)])
+    free = patch[~fixed[patch]]
+    tets_around = adj.of_many(free)
+    owner = np.repeat(free, adj.counts()[free])
+    for _ in range(iterations):
+        corners = nodes[model.tets[tets_around]]  # (P, 4, 3)
+        centroid = np.zeros((model.n_nodes, 3))
+        np.add.at(centroid, owner, corners.sum(axis=1) - nodes[owner])
+        count = np.bincount(owner, minlength=model.n_nodes)[free]
+        nodes[free] = centroid[free] / (3.0 * count[:, None])
+    log.info("untangling: %d elements left inverted; %d nodes around them reset by smoothing", bad.size, free.size)
+    return untangle(model.with_nodes(nodes), fixed, rounds=rounds)

@@ -2,7 +2,7 @@ import numpy as np
 
 from iavca import FEModel
 from iavca.quality import scaled_jacobians
-from iavca.smoothing import MAX_UNTANGLE_STEP, improve_quality, interface_nodes, interface_normals, untangle
+from iavca.smoothing import MAX_UNTANGLE_STEP, improve_quality, interface_nodes, interface_normals, untangle, untangle_patches
 
 from conftest import block_mesh, make_model
 
@@ -55,3 +55,17 @@ def test_interface_normals_slide_on_one_interface_only():
     assert np.isnan(normals).any()  # where the skin meets the fat/bone interface
     merged = interface_normals(model, materials=np.ones(model.n_elements, int))
     assert not np.isnan(merged[np.setdiff1d(np.arange(model.n_nodes), model.boundary_nodes)]).any()
+
+
+def test_untangle_patches_resets_a_knot():
+    xyz, tets = block_mesh(5, spacing=10.0)
+    xyz = xyz.copy()
+    inner = np.flatnonzero(np.all((xyz > 5.0) & (xyz < 45.0), axis=1))
+    a, b = inner[0], inner[1]
+    xyz[[a, b]] = xyz[[b, a]] + 1.0  # two neighbours swapped: a knot
+    model = FEModel.from_arrays(xyz, tets)
+    assert scaled_jacobians(model.nodes_mm, model.tets).min() < 0
+    fixed = interface_nodes(model)
+    nodes = untangle_patches(model, fixed)
+    assert scaled_jacobians(nodes, model.tets).min() > 0
+    assert np.array_equal(nodes[fixed], model.nodes_mm[fixed])

@@ -32,7 +32,7 @@ from scipy.spatial import cKDTree
 from ..model import FEModel
 from ..quality import assess, scaled_jacobians
 from ..rbf import ThinPlateSpline
-from ..smoothing import improve_quality, interface_normals, untangle
+from ..smoothing import improve_quality, interface_normals, untangle_patches
 from .anatomy import mesher_regions
 from .store import StandardAnatomy
 
@@ -228,7 +228,7 @@ def individualize(std: StandardAnatomy, skin_mm: np.ndarray, skin_triangles: np.
         untangled = improve_quality(model, fixed, threshold=1e-3, sweeps=repair_sweeps, normals=normals, n_random=8)
         model = model.with_nodes(untangled.nodes_mm)
         if untangled.below_after:  # last resort where surfaces crease: every node but the joints may move freely
-            model = model.with_nodes(untangle(model, fixed))
+            model = model.with_nodes(untangle_patches(model, fixed))
     fixed |= bone_node
     fixed[skin_nodes] = True
     normals[fixed] = 0.0
