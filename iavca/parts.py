@@ -30,6 +30,10 @@ from .segmentation import Segmentation, TransitionRegion
 
 log = logging.getLogger(__name__)
 
+#: Trunk elements within this normalized distance of a limb's axis (distance over the limb
+#: group's radius) take part in that limb's root joint: its band, or the limb beyond it.
+ROOT_REACH = 2.0
+
 
 def rules() -> dict:
     """The shipped rules, ``skeletons/parts.toml``."""
@@ -159,11 +163,13 @@ def segment(model: FEModel, joints_mm: dict[str, np.ndarray], *, rules_table: di
     in_trunk = nearest == group_names.index("trunk")
     tilt = spine.get("tilt_deg", {})
     beyond = {}
+    planes = {}
     for k, name in enumerate(spine["levels"]):
         axis = _unit(trunk_line[k + 2] - trunk_line[k])  # the spine's direction at the level
         t = np.radians(float(tilt.get(name, 0.0)))
         normal = _unit(np.cos(t) * axis + np.sin(t) * _unit(np.array([0.0, 0.0, 1.0]) - axis[2] * axis))
         beyond[name] = (pts - levels[k]) @ normal > 0
+        planes[name] = (levels[k], normal)
     for pname, rule in table["trunk"].items():
         inside = in_trunk.copy()
         if "between" in rule:
@@ -176,6 +182,19 @@ def segment(model: FEModel, joints_mm: dict[str, np.ndarray], *, rules_table: di
     _, arc = _polyline_distance(pts, trunk_line)
     level_arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(trunk_line, axis=0), axis=1))])[1:-1]
     at = dict(zip(spine["levels"], level_arc))
+    # spinal levels: the trunk blends between consecutive spinal bodies across a band around
+    # each level's plane (half the distance to the next level, at most [spine] half_width_mm);
+    # these regions are secondary to the parts (the elements keep their trunk part)
+    chain = [spine["below"], *spine["bodies"], spine["above"]]
+    gaps = np.linalg.norm(np.diff(levels, axis=0), axis=1)
+    for k, name in enumerate(spine["levels"]):
+        origin, normal = planes[name]
+        near = min(gaps[k - 1] if k else np.inf, gaps[k] if k < len(gaps) else np.inf)
+        w = float(min(0.5 * near, spine.get("half_width_mm", 40.0)))
+        band = in_trunk & (np.abs((pts - origin) @ normal) < w)
+        element_region[soft[band]] = len(regions)
+        regions.append(TransitionRegion(f"spine_{name}", chain[k], chain[k + 1], origin, normal, -w, w))
+        region_part.append(-1)
     # limbs: segments between joint planes, and transition bands around each joint
     half = table["half_width_mm"]
     for gname, limb in table["limbs"].items():
@@ -183,6 +202,17 @@ def segment(model: FEModel, joints_mm: dict[str, np.ndarray], *, rules_table: di
         line = lines[gname]
         seg_axes = _unit(np.diff(line, axis=0))
         member = nearest == group_names.index(gname)
+        # the root joint's plane decides between limb and trunk near the limb: limb elements
+        # before its band go to the trunk part, trunk elements beyond it (a buttock below the
+        # gluteal fold, the lateral chest beyond the armpit) to the limb; no rigid seam is left
+        # between the two bodies outside the band
+        root_w = float(half[limb["regions"][0].split("_")[0]])
+        s_root = (pts - js[0]) @ seg_axes[0]
+        near_trunk = in_trunk & (score[gname] < ROOT_REACH)
+        to_trunk = member & (s_root < -root_w)
+        member = (member & ~to_trunk) | (near_trunk & (s_root > root_w))
+        in_trunk = (in_trunk & ~member) | to_trunk
+        element_part[soft[to_trunk]] = index(limb["root"]["part"], "soft")
         segment_of = np.zeros(len(pts), np.int64)
         for k in range(1, len(js)):
             normal = _unit(seg_axes[k - 1] + seg_axes[k])
@@ -193,10 +223,9 @@ def segment(model: FEModel, joints_mm: dict[str, np.ndarray], *, rules_table: di
             normal = seg_axes[0] if k == 0 else _unit(seg_axes[k - 1] + seg_axes[k])
             w = float(half[rname.split("_")[0]])
             s = (pts - js[k]) @ normal
-            near_limb = score[gname] < 1.5 if k == 0 else member
-            band = near_limb & (np.abs(s) < w) & (member | (k == 0))
+            band = member & (np.abs(s) < w)
             if k == 0:  # the root band takes trunk elements on the limb's side too
-                band = (np.abs(s) < w) & (member | (in_trunk & (score[gname] < 1.5)))
+                band = (np.abs(s) < w) & (member | (in_trunk & (score[gname] < ROOT_REACH)))
             element_part[soft[band]] = index(rname, "region")
             element_region[soft[band]] = len(regions)
             parent = limb["root"]["body"] if k == 0 else limb["segments"][k - 1][1]

@@ -81,7 +81,12 @@ def cmd_segment(args: argparse.Namespace) -> int:
     for k, name in enumerate(parts.names):
         print(f"  {k + 1:3d} {name:22s} {counts[name]:9,d} elements  ({parts.part_kind[name]})")
     if args.json:
-        Path(args.json).write_text(json.dumps({"parts": counts, "joint_centres_mm": {k: v.tolist() for k, v in joints.items()}}, indent=1))
+        from scipy.spatial import cKDTree
+
+        nearest = cKDTree(model.nodes_mm).query(np.array(list(joints.values())))[1]
+        Path(args.json).write_text(json.dumps({"parts": counts, "joint_centres_mm": {k: v.tolist() for k, v in joints.items()},
+                                               "joint_centre_node_ids": {k: int(model.node_ids[n]) for k, n in zip(joints, nearest)},
+                                               "joint_centres_from": origin}, indent=1))
     if args.png:
         render_parts(model, parts, args.png, title=Path(args.avatar).stem, overwrite=True)
         print(f"wrote {args.png}")

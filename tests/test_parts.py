@@ -64,7 +64,10 @@ def test_invariants(small, parts):
             assert len(np.unique(seg.node_segment[nodes])) == 1, name
     assert _components(model.tets[parts.element_part == parts.names.index("Vertebrae")], model.n_nodes) == 24
     regions = {r.name: r for r in seg.regions}
-    assert set(regions) == {f"{j}_{s}" for j in ("Hip", "Knee", "Ankle", "Shoulder", "Elbow", "Wrist") for s in "LR"}
+    joints = {f"{j}_{s}" for j in ("Hip", "Knee", "Ankle", "Shoulder", "Elbow", "Wrist") for s in "LR"}
+    levels = {f"spine_{lv}" for lv in ("L5_S1", "L4_L5", "L3_L4", "L2_L3", "L1_L2", "T12_L1", "C7_T1", "C0_C1")}
+    assert set(regions) == joints | levels
+    assert (regions["spine_T12_L1"].parent, regions["spine_T12_L1"].child) == ("lumbar1", "thorax")
     knee = regions["Knee_L"]
     assert (knee.parent, knee.child) == ("femur_l", "tibia_l") and knee.lower_mm < 0 < knee.upper_mm
     w = seg.skinning_weights(model.nodes_mm)[1]
@@ -107,7 +110,12 @@ def test_foreign_mesh_renumbered_without_correspondence(small, parts, tmp_path):
 
     write_model(foreign, foreign_file)
     out = tmp_path / "parts.k"
-    assert main(["segment", str(foreign_file), "--label-map", str(map_file), "-o", str(out)]) == 0
+    report = tmp_path / "parts.json"
+    assert main(["segment", str(foreign_file), "--label-map", str(map_file), "-o", str(out), "--json", str(report)]) == 0
+    import json
+
+    saved = json.loads(report.read_text())
+    assert saved["joint_centres_from"] == "bone geometry" and len(saved["joint_centre_node_ids"]) == 24
     deck = read_model(out)
     assert len(deck.label_names) == 52
     got = np.array([deck.label_names[int(p)] for p in deck.labels])
