@@ -99,6 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_convert)
 
     from .avatars.cli import add_parser as add_avatar
+    from .batch_cli import add_parser as add_batch
     from .repose_cli import add_parser as add_repose
     from .segment_cli import add_parser as add_segment
     from .skeleton.cli import add_parser as add_skeleton
@@ -107,6 +108,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_avatar(sub)
     add_segment(sub)
     add_repose(sub)
+    add_batch(sub)
     return parser
 
 

@@ -312,15 +312,9 @@ def rename_labels(model: FEModel, mapping: dict[str, str]) -> FEModel:
 
 def read_label_map(path) -> dict[str, str]:
     """A label-name map file: TOML ``[labels]`` table of foreign name -> tissue name."""
-    import tomllib
-    from pathlib import Path
+    from .data import read_toml_file
 
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except (OSError, ValueError) as exc:
-        raise InputError(f"cannot read the label map ({exc})", path=path) from None
-    table = data.get("labels")
+    table = read_toml_file(path, "label map").get("labels")
     if not isinstance(table, dict) or not all(isinstance(v, str) for v in table.values()):
         raise InputError("bad label map", path=path, field="labels", expected="a [labels] table of name = tissue name", actual=str(type(table).__name__))
     return dict(table)

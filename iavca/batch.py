@@ -1,0 +1,362 @@
+"""Population batches on dask.distributed: avatars x poses/motions x deformers, resumable.
+
+A plan (TOML, :data:`EXAMPLE_PLAN`) lists avatars, poses, motions and deformers. One task per
+(avatar, deformer) makes the avatar on its worker, fits the deformer once and runs all of that
+avatar's cases, so fits are never repeated and avatars never travel between workers. Every
+case writes into a temporary directory that is renamed to ``OUTDIR/cases/<case>/`` only when
+complete, with a ``case.json`` (inputs, iavca version, content hash, quality summary, timings,
+or the error). A rerun skips cases whose hash matches; a worker killed mid-case leaves only a
+temporary directory (removed at the next start) and dask runs the task again elsewhere.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import importlib.metadata
+import json
+import logging
+import os
+import shutil
+import time
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+
+from .data import read_toml_file
+from .errors import InputError
+
+log = logging.getLogger(__name__)
+
+EXAMPLE_PLAN = '''\
+# iavca batch plan: every avatar x every pose and motion x every deformer is one case.
+resolution = "small"            # small or standard (embedded avatars)
+deformers = ["lbs+rbf"]         # any registered deformer (iavca plugins)
+poses = ["sitting", "squatting"]  # named poses: standing, walking, running, sitting, squatting
+
+# motions = [{ file = "walk.mot", map = "rajagopal", stride = 2 }]
+
+[outputs]
+vtu = true                      # the repositioned model of each pose (motions: XDMF series)
+png = false                     # a picture of each pose
+
+[[avatars]]
+preset = "female_small"
+
+[[avatars]]
+name = "tall_man"
+spec = { sex = "male", height_m = 1.90, mass_kg = 85.0 }
+
+# [[avatars]]
+# file = "body.k"                 # a labelled model with joint-centre node sets or bones
+'''
+
+
+@dataclass(frozen=True)
+class Case:
+    """One case: avatar, deformer and one pose or motion; ``key`` names its directory."""
+
+    avatar: dict
+    deformer: str
+    pose: str | None
+    motion: dict | None
+    resolution: str
+    outputs: dict
+
+    @property
+    def avatar_name(self) -> str:
+        a = self.avatar
+        return a.get("name") or a.get("preset") or Path(a.get("file", "avatar")).stem
+
+    @property
+    def what(self) -> str:
+        return self.pose if self.pose else Path(self.motion["file"]).stem
+
+    @property
+    def key(self) -> str:
+        return f"{self.avatar_name}__{self.deformer.replace('+', '-')}__{self.what}"
+
+    def inputs(self) -> dict:
+        out = {"avatar": self.avatar, "deformer": self.deformer, "pose": self.pose, "motion": self.motion, "resolution": self.resolution,
+               "outputs": self.outputs}
+        if self.motion:
+            out["motion_sha256"] = _file_hash(Path(self.motion["file"]))
+        if "file" in self.avatar:
+            out["avatar_sha256"] = _file_hash(Path(self.avatar["file"]))
+        return out
+
+    def content_hash(self) -> str:
+        text = json.dumps({"inputs": self.inputs(), "iavca": importlib.metadata.version("iavca")}, sort_keys=True)
+        return hashlib.sha256(text.encode()).hexdigest()[:20]
+
+
+def _file_hash(path: Path) -> str:
+    try:
+        return hashlib.sha256(path.read_bytes()).hexdigest()[:20]
+    except OSError as exc:
+        raise InputError(f"cannot read a file the plan names ({exc})", path=path) from None
+
+
+def read_plan(path: str | Path) -> list[Case]:
+    """The cases of a plan file, in order (avatar, deformer, then poses, then motions)."""
+    path = Path(path)
+    plan = read_toml_file(path, "plan")
+    avatars = plan.get("avatars")
+    if not isinstance(avatars, list) or not avatars:
+        raise InputError("the plan lists no avatars", path=path, field="avatars", expected="[[avatars]] tables", actual=str(avatars))
+    for k, a in enumerate(avatars):
+        if sum(x in a for x in ("preset", "spec", "file")) != 1:
+            raise InputError("each avatar needs exactly one of preset, spec, file", path=path, field=f"avatars[{k}]", expected="preset | spec | file",
+                             actual=str(a))
+        if "spec" in a and "name" not in a:
+            raise InputError("an avatar given by spec needs a name", path=path, field=f"avatars[{k}].name", expected="a name", actual="none")
+    poses, motions = list(plan.get("poses", [])), list(plan.get("motions", []))
+    if not poses and not motions:
+        raise InputError("the plan has no poses and no motions", path=path, field="poses", expected="at least one", actual="none")
+    for k, m in enumerate(motions):
+        if "file" not in m:
+            raise InputError("a motion needs a file", path=path, field=f"motions[{k}].file", expected="a .mot path", actual="none")
+        m["file"] = str((path.parent / m["file"]).resolve()) if not Path(m["file"]).is_absolute() else m["file"]
+    outputs = {"vtu": True, "png": False, **plan.get("outputs", {})}
+    cases = [Case(a, d, p, None, plan.get("resolution", "small"), outputs) for a in avatars for d in plan.get("deformers", ["lbs+rbf"]) for p in poses]
+    cases += [Case(a, d, None, m, plan.get("resolution", "small"), outputs) for a in avatars for d in plan.get("deformers", ["lbs+rbf"]) for m in motions]
+    keys = [c.key for c in cases]
+    if len(set(keys)) != len(keys):
+        raise InputError("two cases would share a directory (same avatar name, deformer and pose)", path=path, field="avatars",
+                         expected="unique names", actual=", ".join(sorted({k for k in keys if keys.count(k) > 1})))
+    return cases
+
+
+def is_done(case: Case, out: Path) -> bool:
+    """True if the case's directory holds a complete result for these inputs."""
+    meta = out / "cases" / case.key / "case.json"
+    try:
+        data = json.loads(meta.read_text())
+    except (OSError, ValueError):
+        return False
+    return data.get("content_hash") == case.content_hash() and "error" not in data
+
+
+def _load_avatar(case: Case):
+    from .avatars.bodies import BodySpec
+    from .avatars.make import make
+    from .io import read_model
+
+    a = case.avatar
+    if "preset" in a:
+        return make(a["preset"], resolution=case.resolution)
+    if "spec" in a:
+        return make(spec=BodySpec(**a["spec"]), resolution=case.resolution)
+    return read_model(a["file"])
+
+
+def run_avatar(cases: list[Case], out: str) -> list[dict]:
+    """Worker task: make the avatar, fit once, run every case not done yet; one summary each."""
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    out = Path(out)
+    todo = [c for c in cases if not is_done(c, out)]
+    if not todo:
+        return []
+    start = time.perf_counter()
+    from .pipeline import prepare
+
+    summaries = []
+    try:
+        model = _load_avatar(todo[0])
+        work = out / "cases" / f".{todo[0].avatar_name}__{todo[0].deformer.replace('+', '-')}.fit-{os.getpid()}"
+        work.mkdir(parents=True, exist_ok=True)
+        rep = prepare(model, work, deformer=todo[0].deformer)
+        fit_s = time.perf_counter() - start
+    except Exception as exc:  # noqa: BLE001 - recorded per case; the batch goes on
+        return [_write_case(c, out, None, error=exc, timings={}) for c in todo]
+    for case in todo:
+        t = time.perf_counter()
+        try:
+            summaries.append(_write_case(case, out, _run_case(case, rep), model=model, timings={"fit_s": fit_s}, started=t))
+        except Exception as exc:  # noqa: BLE001
+            summaries.append(_write_case(case, out, None, error=exc, timings={"fit_s": fit_s}))
+    shutil.rmtree(work, ignore_errors=True)
+    return summaries
+
+
+def _run_case(case: Case, rep):
+    """(times, frame results) of one case."""
+    from .skeleton.cli import named_poses
+    from .skeleton.model import resolve_motion
+    from .skeleton.motion import apply_map, load_map, read_motion
+
+    if case.pose:
+        poses = named_poses()
+        if case.pose not in poses:
+            from .errors import UnknownNameError
+
+            raise UnknownNameError("pose", case.pose, poses)
+        frames = resolve_motion(rep.skeleton, read_motion(poses[case.pose]))
+        times, frames = [0.0], [frames[len(frames) // 2]]
+    else:
+        motion = read_motion(case.motion["file"])
+        if case.motion.get("map"):
+            motion = apply_map(motion, load_map(case.motion["map"]))
+        motion = motion.window(stride=int(case.motion.get("stride", 1)))
+        times, frames = list(motion.times_s), resolve_motion(rep.skeleton, motion)
+    return times, [rep.pose(f.values, case.what) for f in frames]
+
+
+def _write_case(case: Case, out: Path, result, *, model=None, error: Exception | None = None, timings: dict, started: float | None = None) -> dict:
+    """Write a case atomically: everything into a temporary directory, then one rename."""
+    final = out / "cases" / case.key
+    tmp = out / "cases" / f".{case.key}.tmp-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    summary = {"case": case.key, "avatar": case.avatar_name, "what": case.what, "deformer": case.deformer, "frames": 0}
+    meta = {"inputs": case.inputs(), "iavca": importlib.metadata.version("iavca"), "content_hash": case.content_hash()}
+    if error is None:
+        times, frames = result
+        _write_outputs(case, tmp, model, times, frames)
+        worst = {
+            "inverted": max(f.quality.n_inverted for f in frames),
+            "share_sj_below_0_2": max(f.quality.share_sj_below_threshold for f in frames),
+            "min_scaled_jacobian": min(f.quality.scaled_jacobian_min for f in frames),
+            "soft_volume_change": max((f.quality.soft_volume_change for f in frames), key=abs),
+            "bone_rigidity_error_mm": max(f.quality.bone_rigidity_error_mm for f in frames),
+        }
+        timings = {**timings, "case_s": time.perf_counter() - started if started else 0.0}
+        meta.update(quality=worst, frames=len(frames), timings=timings)
+        summary.update(frames=len(frames), **worst, seconds=round(timings["case_s"], 2))
+    else:
+        meta.update(error="".join(traceback.format_exception_only(type(error), error)).strip(), timings=timings)
+        summary.update(error=meta["error"])
+    (tmp / "case.json").write_text(json.dumps(meta, indent=1))
+    shutil.rmtree(final, ignore_errors=True)  # an older result for other inputs
+    os.replace(tmp, final)
+    return summary
+
+
+def _write_outputs(case: Case, where: Path, model, times, frames) -> None:
+    from .io import write_model
+
+    if not case.outputs.get("vtu", True):
+        return
+    if case.pose:
+        posed = model.with_nodes(frames[0].nodes_mm)
+        write_model(posed, where / f"{case.what}.vtu")
+        if case.outputs.get("png"):
+            from .avatars.views import render_avatar
+
+            render_avatar(posed, where / f"{case.what}.png", title=case.key)
+    else:
+        from .io.xdmf_series import write_series
+
+        write_series(where / f"{case.what}.xdmf", model.tets, model.labels, times, (f.nodes_mm for f in frames))
+
+
+def clean_partial(out: Path) -> int:
+    """Remove temporary case directories left by workers that died; returns how many."""
+    n = 0
+    for p in (out / "cases").glob(".*"):
+        if p.is_dir():
+            shutil.rmtree(p, ignore_errors=True)
+            n += 1
+    return n
+
+
+def write_summary(out: Path, cases: list[Case]) -> list[dict]:
+    """``summary.csv`` (one row per case, read back from the case directories) and
+    ``summary.png`` (worst scaled Jacobian per case)."""
+    rows = []
+    for c in cases:
+        try:
+            meta = json.loads((out / "cases" / c.key / "case.json").read_text())
+        except (OSError, ValueError):
+            rows.append({"case": c.key, "avatar": c.avatar_name, "what": c.what, "deformer": c.deformer, "error": "missing"})
+            continue
+        q = meta.get("quality", {})
+        rows.append({"case": c.key, "avatar": c.avatar_name, "what": c.what, "deformer": c.deformer, "frames": meta.get("frames", 0),
+                     "inverted": q.get("inverted", ""), "share_sj_below_0_2": q.get("share_sj_below_0_2", ""),
+                     "min_scaled_jacobian": q.get("min_scaled_jacobian", ""), "soft_volume_change": q.get("soft_volume_change", ""),
+                     "bone_rigidity_error_mm": q.get("bone_rigidity_error_mm", ""), "seconds": meta.get("timings", {}).get("case_s", ""),
+                     "error": meta.get("error", "")})
+    fields = ["case", "avatar", "what", "deformer", "frames", "inverted", "share_sj_below_0_2", "min_scaled_jacobian", "soft_volume_change",
+              "bone_rigidity_error_mm", "seconds", "error"]
+    tmp = out / ".summary.csv.tmp"
+    with open(tmp, "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=fields)
+        writer.writeheader()
+        writer.writerows({k: r.get(k, "") for k in fields} for r in rows)
+    os.replace(tmp, out / "summary.csv")
+    _summary_png(out, rows)
+    return rows
+
+
+def _summary_png(out: Path, rows: list[dict]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ok = [r for r in rows if not r.get("error")]
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.35 * len(rows)), 4.0))
+    ax.bar(range(len(ok)), [float(r["min_scaled_jacobian"]) for r in ok], color=["#c0504d" if int(r["inverted"]) else "#4f81bd" for r in ok])
+    ax.set_xticks(range(len(ok)), [r["case"] for r in ok], rotation=90, fontsize=6)
+    ax.axhline(0.0, color="black", linewidth=0.5)
+    ax.set_ylabel("worst scaled Jacobian")
+    ax.set_title("per case; red: inverted elements remain after the quality gate", fontsize=9)
+    fig.tight_layout()
+    tmp = out / ".summary.png.tmp.png"
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    os.replace(tmp, out / "summary.png")
+
+
+def start_client(workers: int, scheduler: str | None):
+    """A dask client: on ``scheduler`` (tcp://HOST:PORT) or a new LocalCluster of ``workers``
+    single-threaded worker processes with BLAS threads pinned to 1."""
+    import dask
+    from dask.distributed import Client, LocalCluster
+
+    if scheduler:
+        return Client(scheduler), None
+    dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None})
+    env = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    dask.config.set({"distributed.nanny.environ": env})
+    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
+    return Client(cluster), cluster
+
+
+def run_batch(plan: str | Path, out: str | Path, *, workers: int = 2, scheduler: str | None = None, progress: bool = True,
+              client=None) -> tuple[list[dict], int]:
+    """Run a plan; returns (summary rows, number of failed cases)."""
+    from dask.distributed import as_completed
+    from rich.progress import Progress
+
+    cases = read_plan(plan)
+    out = Path(out)
+    (out / "cases").mkdir(parents=True, exist_ok=True)
+    removed = clean_partial(out)
+    if removed:
+        log.info("removed %d partial case directories of an interrupted run", removed)
+    groups: dict[tuple, list[Case]] = {}
+    for c in cases:
+        groups.setdefault((json.dumps(c.avatar, sort_keys=True), c.deformer), []).append(c)
+    pending = {k: g for k, g in groups.items() if not all(is_done(c, out) for c in g)}
+    skipped = sum(len(g) for g in groups.values()) - sum(len(g) for g in pending.values())
+    log.info("%d cases: %d done already, %d to run in %d avatar tasks", len(cases), skipped, len(cases) - skipped, len(pending))
+    own = None
+    if client is None and pending:
+        client, own = start_client(workers, scheduler)
+    try:
+        if pending:
+            futures = [client.submit(run_avatar, g, str(out), key=f"avatar-{hashlib.sha1(k[0].encode()).hexdigest()[:8]}-{k[1]}", pure=False,
+                                     retries=2) for k, g in pending.items()]
+            with Progress(disable=not progress, transient=True) as bar:
+                task = bar.add_task("cases", total=len(cases), completed=skipped)
+                for future in as_completed(futures):
+                    bar.advance(task, len(future.result()))
+    finally:
+        if own is not None:
+            client.close()
+            own.close()
+    clean_partial(out)  # what workers killed on the way left behind
+    rows = write_summary(out, cases)
+    failed = sum(1 for r in rows if r.get("error"))
+    return rows, failed

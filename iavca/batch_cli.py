@@ -1,0 +1,34 @@
+"""``iavca batch PLAN.toml -o OUTDIR``: a population batch on dask.distributed."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def cmd_batch(args: argparse.Namespace) -> int:
+    from .batch import EXAMPLE_PLAN, run_batch
+
+    if args.example:
+        sys.stdout.write(EXAMPLE_PLAN)
+        return 0
+    if not args.plan or not args.output:
+        from .errors import InputError
+
+        raise InputError("a plan and an output directory are needed", field="PLAN / -o", expected="iavca batch PLAN.toml -o OUTDIR",
+                         actual="missing")
+    rows, failed = run_batch(args.plan, args.output, workers=args.workers, scheduler=args.scheduler, progress=not args.quiet)
+    if not args.quiet:
+        print(f"{len(rows)} cases, {failed} failed: {Path(args.output) / 'summary.csv'}, {Path(args.output) / 'summary.png'}")
+    return 1 if failed else 0
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("batch", help="avatars x poses/motions x deformers on dask.distributed (resumable)")
+    p.add_argument("plan", nargs="?", type=Path, help="the plan (TOML); see --example")
+    p.add_argument("-o", "--output", type=Path)
+    p.add_argument("--workers", type=int, default=2, help="LocalCluster worker processes (one thread each)")
+    p.add_argument("--scheduler", help="use an existing cluster: tcp://HOST:PORT")
+    p.add_argument("--example", action="store_true", help="print a commented example plan")
+    p.set_defaults(func=cmd_batch)

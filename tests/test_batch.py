@@ -1,0 +1,114 @@
+"""Population batches on dask.distributed: a small plan, resume, a failing case, and a worker
+killed mid-run."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import threading
+import time
+
+import pytest
+
+from iavca.batch import EXAMPLE_PLAN, read_plan, run_batch
+from iavca.errors import InputError
+
+PLAN = '''
+resolution = "small"
+deformers = ["lbs"]
+poses = ["sitting", "standing"]
+[outputs]
+vtu = true
+[[avatars]]
+preset = "female_small"
+[[avatars]]
+preset = "male_average"
+'''
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    from iavca.batch import start_client
+
+    client, cluster = start_client(2, None)
+    yield client, cluster
+    client.close()
+    cluster.close()
+
+
+def _cases(out):
+    return sorted(p.name for p in (out / "cases").iterdir())
+
+
+def test_example_plan_parses(tmp_path):
+    (tmp_path / "plan.toml").write_text(EXAMPLE_PLAN)
+    cases = read_plan(tmp_path / "plan.toml")
+    assert [c.key for c in cases] == ["female_small__lbs-rbf__sitting", "female_small__lbs-rbf__squatting", "tall_man__lbs-rbf__sitting",
+                                      "tall_man__lbs-rbf__squatting"]
+    (tmp_path / "bad.toml").write_text('poses = ["sitting"]\n')
+    with pytest.raises(InputError, match="no avatars"):
+        read_plan(tmp_path / "bad.toml")
+
+
+def test_small_plan_runs_and_resumes(tmp_path, cluster):
+    client, _ = cluster
+    plan = tmp_path / "plan.toml"
+    plan.write_text(PLAN)
+    out = tmp_path / "out"
+    rows, failed = run_batch(plan, out, client=client, progress=False)
+    assert failed == 0 and len(rows) == 4
+    assert _cases(out) == ["female_small__lbs__sitting", "female_small__lbs__standing", "male_average__lbs__sitting", "male_average__lbs__standing"]
+    for name in _cases(out):
+        meta = json.loads((out / "cases" / name / "case.json").read_text())
+        assert meta["content_hash"] and meta["quality"]["bone_rigidity_error_mm"] < 1e-6 and meta["frames"] == 1
+        assert (out / "cases" / name / f"{name.split('__')[-1]}.vtu").is_file()
+    with open(out / "summary.csv") as fh:
+        assert len(list(csv.DictReader(fh))) == 4
+    assert (out / "summary.png").stat().st_size > 1000
+    stamp = {n: os.stat(out / "cases" / n / "case.json").st_mtime_ns for n in _cases(out)}
+    start = time.perf_counter()
+    rows, failed = run_batch(plan, out, client=client, progress=False)  # resume: nothing to do
+    assert failed == 0 and time.perf_counter() - start < 5.0
+    assert stamp == {n: os.stat(out / "cases" / n / "case.json").st_mtime_ns for n in _cases(out)}
+
+
+def test_a_failing_case_is_recorded_and_the_rest_runs(tmp_path, cluster):
+    client, _ = cluster
+    plan = tmp_path / "plan.toml"
+    plan.write_text('deformers = ["lbs"]\nposes = ["sitting", "flying"]\n[[avatars]]\npreset = "female_small"\n')
+    rows, failed = run_batch(plan, tmp_path / "out", client=client, progress=False)
+    assert failed == 1
+    meta = json.loads((tmp_path / "out" / "cases" / "female_small__lbs__flying" / "case.json").read_text())
+    assert "flying" in meta["error"]
+    assert "error" not in json.loads((tmp_path / "out" / "cases" / "female_small__lbs__sitting" / "case.json").read_text())
+
+
+def test_a_killed_worker_leaves_every_case_complete_once(tmp_path, cluster):
+    client, cluster_ = cluster
+    plan = tmp_path / "plan.toml"
+    plan.write_text(PLAN.replace('deformers = ["lbs"]', 'deformers = ["lbs", "dqs"]'))
+    out = tmp_path / "out"
+    result = {}
+    runner = threading.Thread(target=lambda: result.update(zip(("rows", "failed"), run_batch(plan, out, client=client, progress=False))))
+    runner.start()
+    deadline = time.time() + 120
+    killed = False
+    while time.time() < deadline and not killed:  # kill a worker while it works on a task
+        busy = [w for w, tasks in client.processing().items() if tasks]
+        if busy:
+            time.sleep(2.0)
+            for nanny in cluster_.workers.values():
+                if nanny.worker_address in busy and nanny.process and nanny.process.process:
+                    os.kill(nanny.process.process.pid, signal.SIGKILL)
+                    killed = True
+                    break
+        time.sleep(0.2)
+    runner.join(timeout=300)
+    assert killed and not runner.is_alive()
+    assert result["failed"] == 0
+    names = _cases(out)
+    assert len(names) == 8 and len(set(names)) == 8 and not [n for n in names if n.startswith(".")]
+    for name in names:
+        assert json.loads((out / "cases" / name / "case.json").read_text())["frames"] == 1
