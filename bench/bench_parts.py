@@ -15,22 +15,14 @@ import logging
 import time
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
 from iavca.avatars.bodies import joint_centres, make_surface, preset, presets
 from iavca.avatars.make import make
 from iavca.avatars.makehuman import MakeHumanAssets
 from iavca.joint_centres import joint_centres_from_bones
+from iavca.model import connected_pieces
 from iavca.parts import parts_for
 from iavca.segment_cli import render_parts
-
-
-def pieces(tets: np.ndarray, n: int) -> int:
-    rows = np.repeat(tets[:, :1], 3, axis=1).ravel()
-    graph = coo_matrix((np.ones(rows.size), (rows, tets[:, 1:].ravel())), shape=(n, n))
-    _, comp = connected_components(graph, directed=False)
-    return len(np.unique(comp[np.unique(tets)]))
 
 
 def main() -> None:
@@ -50,7 +42,7 @@ def main() -> None:
         seconds = time.perf_counter() - start
         errors[name] = {k: float(np.linalg.norm(found[k] - truth[k])) for k in truth}
         counts = parts.counts()
-        multi = {p: pieces(model.tets[parts.element_part == k], model.n_nodes) for k, p in enumerate(parts.names) if parts.part_kind[p] == "bone"}
+        multi = {p: len(connected_pieces(model.tets[parts.element_part == k], model.n_nodes)) for k, p in enumerate(parts.names) if parts.part_kind[p] == "bone"}
         tables[name] = counts
         unassigned = int(model.n_elements - sum(counts.values()))
         several = {p: n for p, n in multi.items() if n != 1}

@@ -152,7 +152,6 @@ def _load_avatar(case: Case):
 
 def run_avatar(cases: list[Case], out: str) -> list[dict]:
     """Worker task: make the avatar, fit once, run every case not done yet; one summary each."""
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
     out = Path(out)
     todo = [c for c in cases if not is_done(c, out)]
     if not todo:
@@ -181,24 +180,12 @@ def run_avatar(cases: list[Case], out: str) -> list[dict]:
 
 def _run_case(case: Case, rep):
     """(times, frame results) of one case."""
-    from .skeleton.cli import named_poses
-    from .skeleton.model import resolve_motion
-    from .skeleton.motion import apply_map, load_map, read_motion
+    from .pipeline import motion_frames, pose_frames
 
     if case.pose:
-        poses = named_poses()
-        if case.pose not in poses:
-            from .errors import UnknownNameError
-
-            raise UnknownNameError("pose", case.pose, poses)
-        frames = resolve_motion(rep.skeleton, read_motion(poses[case.pose]))
-        times, frames = [0.0], [frames[len(frames) // 2]]
+        times, frames = pose_frames(rep.skeleton, case.pose)
     else:
-        motion = read_motion(case.motion["file"])
-        if case.motion.get("map"):
-            motion = apply_map(motion, load_map(case.motion["map"]))
-        motion = motion.window(stride=int(case.motion.get("stride", 1)))
-        times, frames = list(motion.times_s), resolve_motion(rep.skeleton, motion)
+        times, frames = motion_frames(rep.skeleton, case.motion["file"], map_name=case.motion.get("map"), stride=int(case.motion.get("stride", 1)))
     return times, [rep.pose(f.values, case.what) for f in frames]
 
 

@@ -8,7 +8,7 @@ facts as attributes (file, line, field, expected, actual) as well as in the mess
 from __future__ import annotations
 
 import difflib
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 
 
@@ -112,3 +112,10 @@ class OptionalDependencyError(IavcaError, ImportError):
             f"{feature} needs the package {package!r}; install it with "
             f"`pip install {package}` or `pip install iavca[{extra}]`"
         )
+
+
+def pick(kind: str, name: str, known: Mapping):
+    """``known[name]``, or :class:`UnknownNameError` naming ``kind`` and listing the known ones."""
+    if name not in known:
+        raise UnknownNameError(kind, name, known)
+    return known[name]

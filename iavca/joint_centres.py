@@ -13,13 +13,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from .data import package_toml
 from .errors import InputError
-from .model import FEModel
+from .model import FEModel, connected_pieces
 
 #: Two bone axes closer than this to parallel meet too far away: use the caps' midpoint.
 MIN_AXIS_ANGLE_DEG = 15.0
@@ -94,17 +92,13 @@ def _disc_centroids(model: FEModel) -> np.ndarray:
     t = model.tets[model.labels == ids.get("Intervertebral_disc", -1)]
     if not len(t):
         raise InputError("the model has no intervertebral discs", field="labels", expected="Intervertebral_disc", actual="absent")
-    rows = np.repeat(t[:, :1], 3, axis=1).ravel()
-    graph = coo_matrix((np.ones(rows.size), (rows, t[:, 1:].ravel())), shape=(model.n_nodes, model.n_nodes))
-    _, comp = connected_components(graph, directed=False)
-    nodes = np.unique(t)
-    centroids = np.array([model.nodes_mm[nodes[comp[nodes] == c]].mean(axis=0) for c in np.unique(comp[nodes])])
+    centroids = np.array([model.nodes_mm[piece].mean(axis=0) for piece in connected_pieces(t, model.n_nodes)])
     return centroids[np.argsort(centroids[:, 1])]
 
 
 def joint_centres_from_bones(model: FEModel, rules: dict | None = None) -> tuple[dict[str, np.ndarray], dict[str, int]]:
     """(joint name -> centre (3,) mm, joint name -> nearest node index) from bone geometry."""
-    from .avatars.bodies import _subtalar
+    from .avatars.bodies import subtalar_centres
 
     rules = rules or package_toml("iavca.skeletons", "joint_centres.toml")
     bones: dict[str, LongBone] = {}
@@ -139,8 +133,7 @@ def joint_centres_from_bones(model: FEModel, rules: dict | None = None) -> tuple
             deferred[joint] = rule["subtalar"]
         else:
             raise InputError("unknown joint-centre rule", field=joint, expected="sphere, between, cap, disc or subtalar", actual=str(rule))
-    for joint, side in deferred.items():
-        out[joint] = _subtalar(out[f"ankle_{side}"], out[f"mtp_{side}"], side)
+    out.update(subtalar_centres(out, deferred))
     tree = cKDTree(model.nodes_mm)
     nearest = {k: int(tree.query(v)[1]) for k, v in out.items()}
     return out, nearest

@@ -37,6 +37,21 @@ DEGENERATE_SCALED_JACOBIAN = 1e-9
 TET_FACES = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]], dtype=np.int64)
 
 
+def connected_pieces(tets: np.ndarray, n_nodes: int) -> list[np.ndarray]:
+    """Node indices (sorted) of each connected piece of the elements ``tets`` (K, 4): elements
+    sharing a node are connected."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    if not len(tets):
+        return []
+    rows = np.repeat(tets[:, :1], 3, axis=1).ravel()
+    graph = coo_matrix((np.ones(rows.size), (rows, tets[:, 1:].ravel())), shape=(n_nodes, n_nodes))
+    _, component = connected_components(graph, directed=False)
+    nodes = np.unique(tets)
+    return [nodes[component[nodes] == c] for c in np.unique(component[nodes])]
+
+
 def readonly(array: np.ndarray, dtype: np.dtype | type, name: str) -> np.ndarray:
     """Return ``array`` as a C-contiguous read-only array of ``dtype``.
 

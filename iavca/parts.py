@@ -156,7 +156,6 @@ def segment(model: FEModel, joints_mm: dict[str, np.ndarray], *, rules_table: di
     nearest = np.argmin(np.vstack([score[g] for g in group_names]), axis=0)
 
     regions: list[TransitionRegion] = []
-    region_part: list[int] = []
     element_region = np.full(model.n_elements, -1, np.int64)  # the band each element lies in
     # trunk: cut by a plane through each spinal level, normal to the spine there (tilted
     # towards anterior, +z, by the level's `tilt_deg`: the head takes the chin)
@@ -179,7 +178,6 @@ def segment(model: FEModel, joints_mm: dict[str, np.ndarray], *, rules_table: di
         if "below" in rule:
             inside &= ~beyond[rule["below"]]
         element_part[soft[inside]] = index(pname, "soft")
-    _, arc = _polyline_distance(pts, trunk_line)
     level_arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(trunk_line, axis=0), axis=1))])[1:-1]
     at = dict(zip(spine["levels"], level_arc))
     # spinal levels: the trunk blends between consecutive spinal bodies across a band around
@@ -194,7 +192,6 @@ def segment(model: FEModel, joints_mm: dict[str, np.ndarray], *, rules_table: di
         band = in_trunk & (np.abs((pts - origin) @ normal) < w)
         element_region[soft[band]] = len(regions)
         regions.append(TransitionRegion(f"spine_{name}", chain[k], chain[k + 1], origin, normal, -w, w))
-        region_part.append(-1)
     # limbs: segments between joint planes, and transition bands around each joint
     half = table["half_width_mm"]
     for gname, limb in table["limbs"].items():
@@ -232,7 +229,6 @@ def segment(model: FEModel, joints_mm: dict[str, np.ndarray], *, rules_table: di
             child = limb["segments"][k][1]
             side = gname.split("_")[-1]
             regions.append(TransitionRegion(rname if rname.endswith(f"_{side}") else f"{rname}_{side}", parent, child, js[k], normal, -w, w))
-            region_part.append(index(rname, "region"))
     if np.any(element_part < 0):
         bad = int(np.sum(element_part < 0))
         raise InputError(f"{bad} elements got no part (check the joint centres)", field="parts", expected="every element in one part", actual=f"{bad} left")
@@ -320,23 +316,21 @@ def read_label_map(path) -> dict[str, str]:
     return dict(table)
 
 
-def standard_parts(resolution: str) -> Parts:
-    """The parts of the shipped standard anatomy at ``resolution`` (from its own joint centres)."""
-    from .avatars.store import load
-
-    std = load(resolution)
+def standard_parts(std) -> Parts:
+    """The parts of a standard anatomy (:class:`iavca.avatars.store.StandardAnatomy`), from its
+    own joint centres."""
     return segment(std.model(), dict(zip(std.joint_names, std.joints_mm)))
 
 
 def parts_for(model: FEModel, joints_mm: dict[str, np.ndarray]) -> Parts:
     """Parts of ``model``: carried from the standard anatomy by correspondence when ``model``
     has its elements (an embedded avatar), else by the geometric rules."""
-    from .avatars.store import data_path, load
     from .avatars.standard import resolutions
+    from .avatars.store import data_path, load
 
     for name in resolutions():
         if data_path(name).is_file():
             std = load(name)
             if std.tets.shape == model.tets.shape and np.array_equal(std.tets, model.tets):
-                return segment(model, joints_mm, like=standard_parts(name))
+                return segment(model, joints_mm, like=standard_parts(std))
     return segment(model, joints_mm)

@@ -9,7 +9,7 @@ coordinate values (an OpenSim pose) to node positions and a :class:`FrameResult`
 
 Quality gate: a frame with inverted elements is repaired by moving soft-tissue nodes only
 (bones and skin fixed; :func:`iavca.smoothing.improve_quality`, then
-:func:`iavca.smoothing.untangle`); what cannot be repaired stays counted in the result, and
+:func:`iavca.smoothing.untangle_patches`); what cannot be repaired stays counted in the result, and
 the caller decides (the CLI exits non-zero in ``--strict`` mode and says so loudly).
 """
 
@@ -77,6 +77,31 @@ class Repositioner:
         if quality.n_inverted:
             log.warning("%s: %d inverted elements remain after repair", name or "frame", quality.n_inverted)
         return FrameResult(name, nodes, quality, inverted, time.perf_counter() - start)
+
+
+def pose_frames(skeleton, name: str) -> tuple[list[float], list]:
+    """([0.0], [resolved values]) of a named pose; a pose shipped as a motion (walking,
+    running) gives its middle frame."""
+    from .skeleton.cli import named_pose
+    from .skeleton.model import resolve_motion
+    from .skeleton.motion import read_motion
+
+    frames = resolve_motion(skeleton, read_motion(named_pose(name)))
+    return [0.0], [frames[len(frames) // 2]]
+
+
+def motion_frames(skeleton, path, *, map_name: str | None = None, start_s: float | None = None, end_s: float | None = None, stride: int = 1,
+                  strict: bool = False) -> tuple[list[float], list]:
+    """(times s, resolved values per frame) of a ``.mot``, through a coordinate map if given,
+    windowed and strided."""
+    from .skeleton.model import resolve_motion
+    from .skeleton.motion import apply_map, load_map, read_motion
+
+    motion = read_motion(path)
+    if map_name:
+        motion = apply_map(motion, load_map(map_name))
+    motion = motion.window(start_s=start_s, end_s=end_s, stride=stride)
+    return list(motion.times_s), resolve_motion(skeleton, motion, strict=strict)
 
 
 def repair_frame(posed: FEModel, parts: Parts) -> np.ndarray:

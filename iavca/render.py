@@ -17,6 +17,22 @@ from .io.atomic import atomic_outputs
 from .model import FEModel
 
 
+def kind_colours(items, bone_palette: Sequence[str], other_palette: Sequence[str]) -> dict:
+    """Key -> colour for ``items`` of (key, kind, fixed colour or None): a fixed colour where
+    given, else the next colour of ``bone_palette`` for kind "bone" and of ``other_palette``
+    for the rest, each palette cycled in its own order."""
+    out, used = {}, {"bone": 0, "other": 0}
+    for key, kind, fixed in items:
+        if fixed:
+            out[key] = fixed
+            continue
+        group = "bone" if kind == "bone" else "other"
+        palette = bone_palette if group == "bone" else other_palette
+        out[key] = palette[used[group] % len(palette)]
+        used[group] += 1
+    return out
+
+
 def _pyvista():
     try:
         import pyvista

@@ -46,27 +46,16 @@ def _applied_mot(path: Path, skeleton, times, resolved) -> None:
 
 
 def _frames(skeleton, args):
-    """[(name, times, resolved frames)] for the named poses or the motion."""
-    from .skeleton.cli import named_poses
-    from .skeleton.model import resolve_motion
-    from .skeleton.motion import apply_map, load_map, read_motion
+    """[(name, times, resolved frames, is a motion)] for the motion and the named poses."""
+    from .pipeline import motion_frames, pose_frames
 
     out = []
     if args.motion:
-        motion = read_motion(args.motion)
-        if args.map:
-            motion = apply_map(motion, load_map(args.map))
-        motion = motion.window(start_s=args.start, end_s=args.end, stride=args.stride)
-        out.append((Path(args.motion).stem, list(motion.times_s), resolve_motion(skeleton, motion, strict=args.strict_ranges), True))
-    poses = named_poses()
+        times, frames = motion_frames(skeleton, args.motion, map_name=args.map, start_s=args.start, end_s=args.end, stride=args.stride,
+                                      strict=args.strict_ranges)
+        out.append((Path(args.motion).stem, times, frames, True))
     for name in args.pose or []:
-        if name not in poses:
-            from .errors import UnknownNameError
-
-            raise UnknownNameError("pose", name, poses)
-        frames = resolve_motion(skeleton, read_motion(poses[name]))
-        k = len(frames) // 2  # a motion shipped as a named pose: its middle frame
-        out.append((name, [0.0], [frames[k]], False))
+        out.append((name, *pose_frames(skeleton, name), False))
     return out
 
 

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+_BONE_PALETTE = ("#efe6c8", "#e3d3a3", "#d9c9a0", "#f5efdc")
 _PALETTE = ("#1f77b4", "#aec7e8", "#ff7f0e", "#ffbb78", "#2ca02c", "#98df8a", "#d62728", "#ff9896", "#9467bd", "#c5b0d5",
             "#8c564b", "#c49c94", "#e377c2", "#f7b6d2", "#7f7f7f", "#c7c7c7", "#bcbd22", "#dbdb8d", "#17becf", "#9edae5",
             "#393b79", "#637939", "#8c6d31", "#843c39", "#7b4173", "#3182bd", "#e6550d", "#31a354", "#756bb1", "#636363")
@@ -27,9 +28,9 @@ def load_avatar(avatar: str, resolution: str):
 
 def avatar_joints(model) -> tuple[dict[str, np.ndarray], str]:
     """(joint centres, where from): the model's joint-centre node sets, else bone geometry."""
-    from .avatars.store import JOINT_SET_PREFIX
+    from .avatars.store import joint_centres_from_node_sets
 
-    sets = {ns.title[len(JOINT_SET_PREFIX):]: model.nodes_mm[ns.nodes].mean(axis=0) for ns in model.node_sets if ns.title.startswith(JOINT_SET_PREFIX)}
+    sets = joint_centres_from_node_sets(model)
     if sets:
         return sets, "joint-centre node sets"
     from .joint_centres import joint_centres_from_bones
@@ -38,16 +39,9 @@ def avatar_joints(model) -> tuple[dict[str, np.ndarray], str]:
 
 
 def part_colours(parts) -> dict[int, str]:
-    bone = ("#efe6c8", "#e3d3a3", "#d9c9a0", "#f5efdc")
-    out, b, s = {}, 0, 0
-    for k, name in enumerate(parts.names):
-        if parts.part_kind[name] == "bone":
-            out[k] = bone[b % len(bone)]
-            b += 1
-        else:
-            out[k] = _PALETTE[s % len(_PALETTE)]
-            s += 1
-    return out
+    from .render import kind_colours
+
+    return kind_colours(((k, parts.part_kind[name], None) for k, name in enumerate(parts.names)), _BONE_PALETTE, _PALETTE)
 
 
 def render_parts(model, parts, path, *, title: str = "", overwrite: bool = False) -> Path:

@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
 from iavca import FEModel
 from iavca.avatars.store import load
 from iavca.cli import main
 from iavca.io import read_model
 from iavca.joint_centres import joint_centres_from_bones, sphere_fit
+from iavca.model import connected_pieces
 from iavca.parts import rename_labels, segment
 
 MULTI_PIECE = {"Vertebrae", "Intervertebral_disc"}  # one piece per spinal level, each its own body
@@ -30,10 +29,7 @@ def parts(small):
 
 
 def _components(tets: np.ndarray, n: int) -> int:
-    rows = np.repeat(tets[:, :1], 3, axis=1).ravel()
-    graph = coo_matrix((np.ones(rows.size), (rows, tets[:, 1:].ravel())), shape=(n, n))
-    _, comp = connected_components(graph, directed=False)
-    return len(np.unique(comp[np.unique(tets)]))
+    return len(connected_pieces(tets, n))
 
 
 def test_the_figure_7_parts(parts):

@@ -31,17 +31,24 @@ def test_interface_nodes_are_boundary_and_label_interfaces():
     assert np.array_equal(fixed, mixed | np.isin(np.arange(model.n_nodes), model.boundary_nodes))
 
 
+def _untangled(xyz, tets, method):
+    """(model, fixed, nodes): ``method`` run on a tangled block with its interface nodes fixed;
+    checks it starts tangled, ends with none inverted, and keeps the fixed nodes."""
+    model = FEModel.from_arrays(xyz, tets)
+    assert scaled_jacobians(model.nodes_mm, model.tets).min() < 0
+    fixed = interface_nodes(model)
+    nodes = method(model, fixed)
+    assert scaled_jacobians(nodes, model.tets).min() > 0
+    assert np.array_equal(nodes[fixed], model.nodes_mm[fixed])
+    return model, fixed, nodes
+
+
 def test_untangle_frees_an_inverted_node_within_its_star():
     xyz, tets = block_mesh(4, spacing=10.0)
     centre = np.flatnonzero(np.all(xyz == 20.0, axis=1))[0]
     xyz = xyz.copy()
     xyz[centre] += np.array([12.0, -11.0, 3.0])  # pushed through its neighbours: inverted tets
-    model = FEModel.from_arrays(xyz, tets)
-    assert scaled_jacobians(model.nodes_mm, model.tets).min() < 0
-    fixed = interface_nodes(model)
-    nodes = untangle(model, fixed)
-    assert scaled_jacobians(nodes, model.tets).min() > 0
-    assert np.array_equal(nodes[fixed], model.nodes_mm[fixed])
+    model, fixed, nodes = _untangled(xyz, tets, untangle)
     assert np.linalg.norm(nodes[centre] - xyz[centre]) < 4 * 10.0 * MAX_UNTANGLE_STEP
 
 
@@ -63,9 +70,4 @@ def test_untangle_patches_resets_a_knot():
     inner = np.flatnonzero(np.all((xyz > 5.0) & (xyz < 45.0), axis=1))
     a, b = inner[0], inner[1]
     xyz[[a, b]] = xyz[[b, a]] + 1.0  # two neighbours swapped: a knot
-    model = FEModel.from_arrays(xyz, tets)
-    assert scaled_jacobians(model.nodes_mm, model.tets).min() < 0
-    fixed = interface_nodes(model)
-    nodes = untangle_patches(model, fixed)
-    assert scaled_jacobians(nodes, model.tets).min() > 0
-    assert np.array_equal(nodes[fixed], model.nodes_mm[fixed])
+    _untangled(xyz, tets, untangle_patches)

@@ -19,7 +19,7 @@ import numpy as np
 from scipy.optimize import brentq
 
 from ..data import package_toml
-from ..errors import InputError, UnknownNameError
+from ..errors import InputError, pick
 from .makehuman import DM_TO_MM, MacroParameters, MakeHumanAssets, age_parameter
 
 log = logging.getLogger(__name__)
@@ -70,10 +70,7 @@ def presets() -> dict[str, BodySpec]:
 
 
 def preset(name: str) -> BodySpec:
-    known = presets()
-    if name not in known:
-        raise UnknownNameError("preset", name, known)
-    return known[name]
+    return pick("preset", name, presets())
 
 
 @dataclass(frozen=True, eq=False)
@@ -163,9 +160,14 @@ def joint_centres(surface: BodySurface, assets: MakeHumanAssets | None = None, r
             deferred[name] = rule["subtalar"]
         else:
             raise InputError("unknown rig joint rule", field=name, expected="bone, heads, spine or subtalar", actual=str(rule))
-    for name, side in deferred.items():
-        out[name] = _subtalar(out[f"ankle_{side}"], out[f"mtp_{side}"], side)
+    out.update(subtalar_centres(out, deferred))
     return out
+
+
+def subtalar_centres(centres: Mapping[str, np.ndarray], sides: Mapping[str, str]) -> dict[str, np.ndarray]:
+    """Joint name -> subtalar centre for each ``name: side`` ("l"/"r"), from ``centres``'
+    ``ankle_<side>`` and ``mtp_<side>``."""
+    return {name: _subtalar(centres[f"ankle_{side}"], centres[f"mtp_{side}"], side) for name, side in sides.items()}
 
 
 # Delp 1990 (gait2392): the subtalar centre relative to the ankle (talus frame) and the mtp

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..model import FEModel
+from ..model import FEModel, connected_pieces
 from ..quality import assess, scaled_jacobians
 from ..rbf import ThinPlateSpline
 from ..smoothing import improve_quality, interface_normals, untangle_patches
@@ -107,23 +107,7 @@ def _affine_fit(source: np.ndarray, target: np.ndarray, weight: np.ndarray) -> n
 def _bone_pieces(tets: np.ndarray, labels: np.ndarray, bone_labels, n_nodes: int) -> list[np.ndarray]:
     """Node indices of each connected piece of each bone label (each vertebra and disc is its
     own piece: the column bends between them)."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    pieces = []
-    for label in bone_labels:
-        t = tets[labels == label]
-        if not len(t):
-            continue
-        rows = np.repeat(t[:, :1], 3, axis=1).ravel()
-        graph = coo_matrix((np.ones(rows.size), (rows, t[:, 1:].ravel())), shape=(n_nodes, n_nodes))
-        _, component = connected_components(graph, directed=False)
-        nodes = np.unique(t)
-        for c in np.unique(component[nodes]):
-            piece = nodes[component[nodes] == c]
-            if piece.size >= 4:
-                pieces.append(piece)
-    return pieces
+    return [piece for label in bone_labels for piece in connected_pieces(tets[labels == label], n_nodes) if piece.size >= 4]
 
 
 def _fade_in(at: np.ndarray, residual: np.ndarray, points: np.ndarray, k: int = 8) -> np.ndarray:

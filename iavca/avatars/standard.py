@@ -30,14 +30,14 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..data import package_toml
-from ..errors import OptionalDependencyError, UnknownNameError
-from ..model import FEModel, NodeSet
+from ..errors import OptionalDependencyError, pick
+from ..model import FEModel
 from ..quality import assess
 from ..smoothing import improve_quality, interface_normals
 from . import anatomy
 from .bodies import BodySpec, BodySurface, joint_centres
 from .makehuman import DM_TO_MM, MacroParameters, MakeHumanAssets
-from .store import JOINT_SET_PREFIX, data_path, save
+from .store import data_path, joint_node_sets, save
 from .surface import repair
 
 log = logging.getLogger(__name__)
@@ -64,10 +64,7 @@ def resolutions() -> dict[str, Resolution]:
 
 
 def resolution(name: str) -> Resolution:
-    known = resolutions()
-    if name not in known:
-        raise UnknownNameError("resolution", name, known)
-    return known[name]
+    return pick("resolution", name, resolutions())
 
 
 @dataclass(frozen=True, eq=False)
@@ -261,7 +258,7 @@ def build(res: Resolution, body: StandardBody | None = None, assets: MakeHumanAs
     after = assess(model)
     log.info("standard %s: scaled Jacobian < 0.2 %.2f%% -> %.2f%%, inverted %d -> %d", res.name, 100 * before.share_sj_below_threshold,
              100 * after.share_sj_below_threshold, before.n_inverted, after.n_inverted)
-    sets = tuple(NodeSet(k + 1, JOINT_SET_PREFIX + name, np.array([node])) for k, (name, node) in enumerate(zip(body.joints_mm, joint_nodes)))
+    sets = joint_node_sets(body.joints_mm, joint_nodes)
     model = FEModel.from_arrays(model.nodes_mm, model.tets, model.labels, label_names=names, node_sets=sets, title=model.title)
     boundary = model.boundary_nodes
     tri, bary = _skin_embedding(model.nodes_mm[boundary], body.surface.vertices_mm, body.surface.triangles)

@@ -35,6 +35,17 @@ JOINT_SET_PREFIX = "joint_centre:"
 REBUILD = "iavca avatar build-standard --resolution {name}"
 
 
+def joint_node_sets(names, nodes) -> tuple[NodeSet, ...]:
+    """One node set ``joint_centre:<name>`` per joint, holding its joint-centre node."""
+    return tuple(NodeSet(k + 1, JOINT_SET_PREFIX + name, np.array([node])) for k, (name, node) in enumerate(zip(names, nodes)))
+
+
+def joint_centres_from_node_sets(model: FEModel) -> dict[str, np.ndarray]:
+    """Joint name -> centre (mm): the mean of each non-empty ``joint_centre:<name>`` node set."""
+    return {ns.title[len(JOINT_SET_PREFIX):]: model.nodes_mm[ns.nodes].mean(axis=0) for ns in model.node_sets
+            if ns.title.startswith(JOINT_SET_PREFIX) and ns.nodes.size}
+
+
 @dataclass(frozen=True, eq=False)
 class StandardAnatomy:
     """The standard anatomy at one resolution, with its skin embedding and joint nodes."""
@@ -70,7 +81,7 @@ class StandardAnatomy:
         """An :class:`FEModel` of this topology at ``nodes_mm`` (default the standard body),
         with the tissue label table and the joint-centre node sets."""
         names = {int(k): v["name"] for k, v in tissue_table()["labels"].items()}
-        sets = tuple(NodeSet(k + 1, JOINT_SET_PREFIX + name, np.array([node])) for k, (name, node) in enumerate(zip(self.joint_names, self.joint_nodes)))
+        sets = joint_node_sets(self.joint_names, self.joint_nodes)
         return FEModel.from_arrays(self.nodes_mm if nodes_mm is None else nodes_mm, self.tets.astype(np.int64), self.labels.astype(np.int32),
                                    label_names={k: v for k, v in names.items() if k in set(np.unique(self.labels).tolist())}, node_sets=sets,
                                    title=title or f"iavca standard anatomy ({self.resolution})")

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from ..model import FEModel
-from ..render import Panel, render_panels
+from ..render import Panel, kind_colours, render_panels
 from .anatomy import tissue_table
 
 _BONE_PALETTE = ("#efe6c8", "#e3d3a3", "#d9c9a0", "#f5efdc", "#cbb98d", "#e8dcb5")
@@ -19,19 +19,8 @@ _ORGAN_PALETTE = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564
 def label_colours(model: FEModel) -> dict[int, str]:
     """Label -> colour for the labels present in ``model``."""
     table = {int(k): v for k, v in tissue_table()["labels"].items()}
-    out = {}
-    bones = organs = 0
-    for label in model.label_ids.tolist():
-        entry = table.get(label, {})
-        if "color" in entry:
-            out[label] = entry["color"]
-        elif entry.get("kind") == "bone":
-            out[label] = _BONE_PALETTE[bones % len(_BONE_PALETTE)]
-            bones += 1
-        else:
-            out[label] = _ORGAN_PALETTE[organs % len(_ORGAN_PALETTE)]
-            organs += 1
-    return out
+    entries = [(label, table.get(label, {})) for label in model.label_ids.tolist()]
+    return kind_colours(((label, e.get("kind"), e.get("color")) for label, e in entries), _BONE_PALETTE, _ORGAN_PALETTE)
 
 
 def soft_labels(model: FEModel) -> tuple[int, ...]:

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..avatars.store import JOINT_SET_PREFIX
+from ..avatars.store import JOINT_SET_PREFIX, joint_centres_from_node_sets
 from ..data import package_files
 from ..errors import InputError
 
@@ -20,6 +20,13 @@ log = logging.getLogger(__name__)
 def named_poses() -> dict[str, Path]:
     """Name -> path of the named poses and motions shipped in ``skeletons/poses``."""
     return package_files("iavca.skeletons", "poses", ".mot")
+
+
+def named_pose(name: str) -> Path:
+    """The shipped ``.mot`` of one named pose; :class:`UnknownNameError` listing the others."""
+    from ..errors import pick
+
+    return pick("pose", name, named_poses())
 
 
 def joint_centres_from_file(path: Path) -> dict[str, np.ndarray]:
@@ -41,8 +48,7 @@ def joint_centres_from_file(path: Path) -> dict[str, np.ndarray]:
     from ..io import read_model
 
     model = read_model(path)
-    out = {ns.title[len(JOINT_SET_PREFIX):]: model.nodes_mm[ns.nodes].mean(axis=0) for ns in model.node_sets
-           if ns.title.startswith(JOINT_SET_PREFIX) and ns.nodes.size}
+    out = joint_centres_from_node_sets(model)
     if not out:
         raise InputError(f"no node sets titled '{JOINT_SET_PREFIX}<name>' (the avatar's joint-centre nodes)", path=path,
                          field="node sets")
@@ -94,19 +100,14 @@ def cmd_show(args: argparse.Namespace) -> int:
 
     _opensim_log_follows_ours()
     skeleton = Skeleton(args.osim)
-    poses = named_poses()
-    names = args.pose or sorted(poses, key=["standing", "walking", "running", "sitting", "squatting"].index)
+    names = args.pose or sorted(named_poses(), key=["standing", "walking", "running", "sitting", "squatting"].index)
     frame = FrameMap.default()
     index = {j: k for k, j in enumerate(skeleton.joints)}
     bones = tuple((index[p], index[c]) for c in skeleton.joints for p in skeleton.joints
                   if skeleton.joint_parent[c] == skeleton.joint_child[p])
     panels = []
     for name in names:
-        if name not in poses:
-            from ..errors import UnknownNameError
-
-            raise UnknownNameError("pose", name, poses)
-        frames = resolve_motion(skeleton, read_motion(poses[name]))
+        frames = resolve_motion(skeleton, read_motion(named_pose(name)))
         k = len(frames) // 2
         fk = skeleton.forward_kinematics(frames[k].values)
         panels.append(SkeletonPanel(name if len(frames) == 1 else f"{name} (frame {k + 1}/{len(frames)})", frame.points(fk.joint_centres_m), bones))

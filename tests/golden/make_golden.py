@@ -24,11 +24,8 @@ HERE = Path(__file__).resolve().parent
 def compute() -> dict[str, np.ndarray]:
     """``"<deformer>/<pose>"`` -> (N, 3) displacement in mm, from a fresh small avatar."""
     from iavca.avatars.make import make
-    from iavca.pipeline import prepare
+    from iavca.pipeline import pose_frames, prepare
     from iavca.plugins import create_deformer
-    from iavca.skeleton.cli import named_poses
-    from iavca.skeleton.model import resolve_motion
-    from iavca.skeleton.motion import read_motion
 
     model = make(AVATAR, resolution="small")
     with tempfile.TemporaryDirectory() as work:
@@ -37,8 +34,8 @@ def compute() -> dict[str, np.ndarray]:
         for name in DEFORMERS:
             deformer = create_deformer(name).fit(model, rep.parts.segmentation, None)
             for pose in POSES:
-                frames = resolve_motion(rep.skeleton, read_motion(named_poses()[pose]))
-                transforms = rep.mapper.map(rep.skeleton.forward_kinematics(frames[len(frames) // 2].values)).transforms
+                _, (frame,) = pose_frames(rep.skeleton, pose)
+                transforms = rep.mapper.map(rep.skeleton.forward_kinematics(frame.values)).transforms
                 out[f"{name}/{pose}"] = deformer.deform(transforms) - model.nodes_mm
     return out
 
