@@ -27,6 +27,7 @@ from .data import package_toml
 from .errors import InputError
 from .model import FEModel
 from .segmentation import Segmentation, TransitionRegion
+from .weights import harmonic_weights
 
 log = logging.getLogger(__name__)
 
@@ -295,7 +296,9 @@ def _segmentation(model, element_part, element_region, names, table, regions, is
         raise InputError("nodes without a body after re-segmentation", field="nodes", expected="every node used by an element",
                          actual=f"{int(np.sum(node_segment < 0))} unused nodes")
     part_names = {k: n for k, n in enumerate(names)}
-    return Segmentation(tuple(segments), node_segment, node_is_bone, node_region, tuple(regions), element_part.astype(np.int32), part_names)
+    influences, influence_weights = harmonic_weights(model, node_segment, node_region >= 0)
+    return Segmentation(tuple(segments), node_segment, node_is_bone, node_region, tuple(regions), element_part.astype(np.int32), part_names,
+                        influences, influence_weights)
 
 
 def rename_labels(model: FEModel, mapping: dict[str, str]) -> FEModel:

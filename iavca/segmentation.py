@@ -79,6 +79,9 @@ class Segmentation:
     :param regions: the transition regions.
     :param element_part: (M,) repositioning part of each element (the report's 53 parts), or
         an empty array when not known; ``part_names`` names them.
+    :param influences: (N, K) segment indices and ``influence_weights`` (N, K) their weights,
+        computed on the mesh (:func:`iavca.weights.harmonic_weights`); empty arrays: the
+        regions' planar ramps (:meth:`TransitionRegion.child_weight`) give the weights.
     """
 
     segments: tuple[str, ...]
@@ -88,6 +91,8 @@ class Segmentation:
     regions: tuple[TransitionRegion, ...] = ()
     element_part: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
     part_names: Mapping[int, str] = field(default_factory=dict)
+    influences: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int64))
+    influence_weights: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "segments", tuple(self.segments))
@@ -97,7 +102,11 @@ class Segmentation:
         object.__setattr__(self, "node_region", _ro(self.node_region, np.int32))
         object.__setattr__(self, "element_part", _ro(self.element_part, np.int32))
         object.__setattr__(self, "part_names", MappingProxyType(dict(self.part_names)))
+        object.__setattr__(self, "influences", _ro(self.influences, np.int64))
+        object.__setattr__(self, "influence_weights", _ro(self.influence_weights, np.float64))
         n = self.node_segment.shape[0]
+        if len(self.influences) and (self.influences.shape[0] != n or self.influence_weights.shape != self.influences.shape):
+            raise SegmentationError(f"influences and influence_weights must have the same shape ({n}, K), got {self.influences.shape} and {self.influence_weights.shape}")
         if self.node_is_bone.shape != (n,) or self.node_region.shape != (n,):
             raise SegmentationError(
                 f"len(node_segment) = {n}, but node_is_bone has shape {self.node_is_bone.shape} "
@@ -131,14 +140,17 @@ class Segmentation:
             raise UnknownNameError("segment", name, self.segments) from None
 
     def skinning_weights(self, nodes_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Two influences per node (Eq. 4 with m = 2): ((N, 2) segment indices, (N, 2) weights).
+        """Influences per node (Eq. 4): ((N, K) segment indices, (N, K) weights); K = 2 for the
+        planar ramps (two bones per joint), the ``influences``' K when set.
 
         Rigid nodes get (own segment, weight 1) and (own segment, 0). Weights are >= 0 and sum
-        to 1 for every node.
+        to 1 for every node. With ``influences`` set they are returned as they are.
         """
         xyz = np.asarray(nodes_mm, dtype=np.float64)
         if xyz.shape != (self.n_nodes, 3):
             raise SegmentationError(f"`nodes_mm` must have shape ({self.n_nodes}, 3), got {xyz.shape}")
+        if len(self.influences):
+            return np.array(self.influences), np.array(self.influence_weights)
         segs = np.repeat(self.node_segment[:, None].astype(np.int64), 2, axis=1)
         weights = np.zeros((self.n_nodes, 2))
         weights[:, 0] = 1.0

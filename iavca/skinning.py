@@ -76,21 +76,20 @@ BLENDS = {"lbs": lbs, "dqs": dqs}
 
 @dataclass(frozen=True, eq=False)
 class _Group:
-    index: np.ndarray  # (k,) point indices
-    first: int  # segment of weight 1 - w
-    second: int  # segment of weight w (== first for rigid points)
-    w: np.ndarray  # (k, 1) weight of ``second``
+    index: np.ndarray  # (k,) output rows
+    segments: tuple[int, ...]  # the segments blended (one: rigid points)
+    w: np.ndarray  # (k, len(segments)) their weights
     points: np.ndarray  # (k, 3) rest positions
 
 
 @dataclass(frozen=True, eq=False)
 class SkinningPlan:
-    """Points grouped by their pair of segments, so that a frame costs two small matrix
-    products per group instead of a gather of one matrix per point.
+    """Points grouped by the set of segments they blend, so that a frame costs one small
+    matrix product per segment of a group instead of a gather of one matrix per point.
 
-    Build it once (``fit``) from rest ``points`` (N, 3), ``segments`` (N, 2) and ``weights``
-    (N, 2); :meth:`apply` then moves the points for each frame. Rigid points (first weight 1)
-    move by their segment's transform exactly.
+    Build it once (``fit``) from rest ``points`` (N, 3), ``segments`` (N, K) and ``weights``
+    (N, K); :meth:`apply` then moves the points for each frame. Rigid points (one segment of
+    weight 1) move by their segment's transform exactly.
     """
 
     n: int
@@ -101,18 +100,24 @@ class SkinningPlan:
         """``rows`` (N,): where each point goes in the (``n_rows``, 3) output of :meth:`apply`
         (default: row i for point i)."""
         points = np.asarray(points, dtype=np.float64)
+        segments = np.asarray(segments, dtype=np.int64)
+        weights = np.asarray(weights, dtype=np.float64)
         rows = np.arange(len(points)) if rows is None else np.asarray(rows)
-        rigid = weights[:, 0] == 1.0
-        second = np.where(rigid, segments[:, 0], segments[:, 1])
-        keys = np.column_stack([segments[:, 0], second])
-        pairs, inverse = np.unique(keys, axis=0, return_inverse=True)
-        order = np.argsort(inverse.ravel(), kind="stable")
-        bounds = np.searchsorted(inverse.ravel()[order], np.arange(len(pairs) + 1))
+        # an influence of weight 0 is dropped; the same segment twice is one influence
+        keyed = np.where(weights > 0, segments, -1)
+        keyed = np.sort(keyed, axis=1)
+        keyed[:, 1:][keyed[:, 1:] == keyed[:, :-1]] = -1
+        keys = np.sort(keyed, axis=1)
+        groups_keys, inverse = np.unique(keys, axis=0, return_inverse=True)
+        inverse = inverse.ravel()
+        order = np.argsort(inverse, kind="stable")
+        bounds = np.searchsorted(inverse[order], np.arange(len(groups_keys) + 1))
         groups = []
-        for k, (a, b) in enumerate(pairs.tolist()):
+        for k, key in enumerate(groups_keys.tolist()):
             idx = order[bounds[k] : bounds[k + 1]]
-            w = np.where(rigid[idx], 0.0, weights[idx, 1])[:, None]
-            groups.append(_Group(rows[idx], int(a), int(b), w, points[idx].copy()))
+            blended = tuple(s for s in key if s >= 0)
+            w = np.stack([np.where(segments[idx] == s, weights[idx], 0.0).sum(axis=1) for s in blended], axis=1)
+            groups.append(_Group(rows[idx], blended, w, points[idx].copy()))
         return cls(len(points) if n_rows is None else n_rows, tuple(groups))
 
     def apply(self, transforms: SegmentTransforms, method: str = "lbs", out: np.ndarray | None = None) -> np.ndarray:
@@ -121,14 +126,12 @@ class SkinningPlan:
         rot, trans = transforms.rotations, transforms.translations_mm
         out = np.empty((self.n, 3)) if out is None else out
         for g in self.groups:
-            first = g.points @ rot[g.first].T + trans[g.first]
-            if g.first == g.second:
-                out[g.index] = first
+            if len(g.segments) == 1:
+                s = g.segments[0]
+                out[g.index] = g.points @ rot[s].T + trans[s]
             elif method == "lbs":
-                second = g.points @ rot[g.second].T + trans[g.second]
-                out[g.index] = first + g.w * (second - first)
+                out[g.index] = sum(g.w[:, [k]] * (g.points @ rot[s].T + trans[s]) for k, s in enumerate(g.segments))
             else:
-                k = len(g.index)
-                pair = np.broadcast_to(np.array([g.first, g.second]), (k, 2))
-                out[g.index] = BLENDS[method](g.points, pair, np.hstack([1.0 - g.w, g.w]), transforms)
+                blended = np.broadcast_to(np.array(g.segments), (len(g.index), len(g.segments)))
+                out[g.index] = BLENDS[method](g.points, blended, g.w, transforms)
         return out
