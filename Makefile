@@ -26,10 +26,11 @@ bench: install
 	$(BIN)/python bench/bench_avatars.py
 	$(BIN)/python bench/bench_parts.py
 
-# The report's case studies on the default avatar (male_average, standard resolution): the
-# five named poses, with every output of `iavca repose` in demo/.
+# The report's case studies (Figure 11): the four preset avatars at standard resolution, each
+# from standing to walking, running, sitting and squatting, on two dask workers; demo/ gets one
+# directory per case (.vtu, .png, case.json), summary.csv, summary.png and contact_sheet.png.
 demo: install
-	$(BIN)/iavca repose preset:male_average --pose standing --pose walking --pose running --pose sitting --pose squatting -o demo
+	$(BIN)/iavca batch docs/examples/demo_case_studies.toml -o demo --workers 2
 
 clean:
 	rm -rf $(VENV) build *.egg-info

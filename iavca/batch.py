@@ -25,13 +25,14 @@ from pathlib import Path
 
 from .data import read_toml_file
 from .errors import InputError
+from .pipeline import DEFAULT_DEFORMER
 
 log = logging.getLogger(__name__)
 
 EXAMPLE_PLAN = '''\
 # iavca batch plan: every avatar x every pose and motion x every deformer is one case.
 resolution = "small"            # small or standard (embedded avatars)
-deformers = ["lbs+rbf"]         # any registered deformer (iavca plugins)
+deformers = ["dqs"]             # any registered deformer (iavca plugins)
 poses = ["sitting", "squatting"]  # named poses: standing, walking, running, sitting, squatting
 
 # motions = [{ file = "walk.mot", map = "rajagopal", stride = 2 }]
@@ -90,6 +91,10 @@ class Case:
         return hashlib.sha256(text.encode()).hexdigest()[:20]
 
 
+#: The small picture of each pose case that the contact sheet is made of.
+THUMBNAIL = "thumbnail.png"
+
+
 def _file_hash(path: Path) -> str:
     try:
         return hashlib.sha256(path.read_bytes()).hexdigest()[:20]
@@ -118,8 +123,8 @@ def read_plan(path: str | Path) -> list[Case]:
             raise InputError("a motion needs a file", path=path, field=f"motions[{k}].file", expected="a .mot path", actual="none")
         m["file"] = str((path.parent / m["file"]).resolve()) if not Path(m["file"]).is_absolute() else m["file"]
     outputs = {"vtu": True, "png": False, **plan.get("outputs", {})}
-    cases = [Case(a, d, p, None, plan.get("resolution", "small"), outputs) for a in avatars for d in plan.get("deformers", ["lbs+rbf"]) for p in poses]
-    cases += [Case(a, d, None, m, plan.get("resolution", "small"), outputs) for a in avatars for d in plan.get("deformers", ["lbs+rbf"]) for m in motions]
+    cases = [Case(a, d, p, None, plan.get("resolution", "small"), outputs) for a in avatars for d in plan.get("deformers", [DEFAULT_DEFORMER]) for p in poses]
+    cases += [Case(a, d, None, m, plan.get("resolution", "small"), outputs) for a in avatars for d in plan.get("deformers", [DEFAULT_DEFORMER]) for m in motions]
     keys = [c.key for c in cases]
     if len(set(keys)) != len(keys):
         raise InputError("two cases would share a directory (same avatar name, deformer and pose)", path=path, field="avatars",
@@ -206,6 +211,7 @@ def _write_case(case: Case, out: Path, result, *, model=None, error: Exception |
             "min_scaled_jacobian": min(f.quality.scaled_jacobian_min for f in frames),
             "soft_volume_change": max((f.quality.soft_volume_change for f in frames), key=abs),
             "bone_rigidity_error_mm": max(f.quality.bone_rigidity_error_mm for f in frames),
+            "skin_repair_mm": max(f.skin_repair_mm for f in frames),
         }
         timings = {**timings, "case_s": time.perf_counter() - started if started else 0.0}
         meta.update(quality=worst, frames=len(frames), timings=timings)
@@ -228,9 +234,10 @@ def _write_outputs(case: Case, where: Path, model, times, frames) -> None:
         posed = model.with_nodes(frames[0].nodes_mm)
         write_model(posed, where / f"{case.what}.vtu")
         if case.outputs.get("png"):
-            from .avatars.views import render_avatar
+            from .avatars.views import render_avatar, render_thumbnail
 
             render_avatar(posed, where / f"{case.what}.png", title=case.key)
+            render_thumbnail(posed, where / THUMBNAIL, title=case.what)
     else:
         from .io.xdmf_series import write_series
 
@@ -272,6 +279,7 @@ def write_summary(out: Path, cases: list[Case]) -> list[dict]:
         writer.writerows({k: r.get(k, "") for k in fields} for r in rows)
     os.replace(tmp, out / "summary.csv")
     _summary_png(out, rows)
+    _contact_sheet(out, cases, rows)
     return rows
 
 
@@ -293,6 +301,35 @@ def _summary_png(out: Path, rows: list[dict]) -> None:
     fig.savefig(tmp, dpi=120)
     plt.close(fig)
     os.replace(tmp, out / "summary.png")
+
+
+def _contact_sheet(out: Path, cases: list[Case], rows: list[dict]) -> None:
+    """``contact_sheet.png``: the thumbnails of the pose cases, one row per avatar and one
+    column per pose (deformers side by side), each titled with its worst quality figures.
+    Written only when the plan asked for pictures."""
+    tiles = [(c, r) for c, r in zip(cases, rows) if c.pose and (out / "cases" / c.key / THUMBNAIL).is_file()]
+    if not tiles:
+        return
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    avatars = list(dict.fromkeys(c.avatar_name for c, _ in tiles))
+    columns = list(dict.fromkeys((c.pose, c.deformer) for c, _ in tiles))
+    fig, axes = plt.subplots(len(avatars), len(columns), figsize=(2.4 * len(columns), 3.9 * len(avatars)), squeeze=False)
+    for ax in axes.ravel():
+        ax.axis("off")
+    for c, r in tiles:
+        ax = axes[avatars.index(c.avatar_name), columns.index((c.pose, c.deformer))]
+        ax.imshow(plt.imread(out / "cases" / c.key / THUMBNAIL))
+        share = float(r["share_sj_below_0_2"]) * 100 if r.get("share_sj_below_0_2") != "" else float("nan")
+        ax.set_title(f"{c.avatar_name}\n{c.pose} ({c.deformer})\ninverted {r.get('inverted')}, SJ<0.2 {share:.2f} %", fontsize=7)
+    fig.tight_layout()
+    tmp = out / ".contact_sheet.png.tmp.png"
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, out / "contact_sheet.png")
 
 
 def start_client(workers: int, scheduler: str | None):

@@ -20,8 +20,26 @@ def cmd_batch(args: argparse.Namespace) -> int:
                          actual="missing")
     rows, failed = run_batch(args.plan, args.output, workers=args.workers, scheduler=args.scheduler, progress=not args.quiet)
     if not args.quiet:
-        print(f"{len(rows)} cases, {failed} failed: {Path(args.output) / 'summary.csv'}, {Path(args.output) / 'summary.png'}")
+        print(summary_table(rows))
+        sheet = Path(args.output) / "contact_sheet.png"
+        print(f"{len(rows)} cases, {failed} failed: {Path(args.output) / 'summary.csv'}, {Path(args.output) / 'summary.png'}"
+              + (f", {sheet}" if sheet.is_file() else ""))
     return 1 if failed else 0
+
+
+def summary_table(rows: list[dict]) -> str:
+    """The batch's summary rows as a text table (worst figures per case)."""
+    from .repose_cli import format_table
+
+    def pct(value) -> str:
+        return f"{100 * float(value):.2f}" if value not in ("", None) else ""
+
+    head = ["case", "inverted", "SJ<0.2 %", "min SJ", "soft vol %", "rigidity mm", "s", "error"]
+    body = [[r["case"], str(r.get("inverted", "")), pct(r.get("share_sj_below_0_2")),
+             f"{float(r['min_scaled_jacobian']):.3f}" if r.get("min_scaled_jacobian") not in ("", None) else "",
+             pct(r.get("soft_volume_change")), f"{float(r['bone_rigidity_error_mm']):.1e}" if r.get("bone_rigidity_error_mm") not in ("", None) else "",
+             f"{float(r['seconds']):.1f}" if r.get("seconds") not in ("", None) else "", (r.get("error") or "")[:60]] for r in rows]
+    return format_table(body, head)
 
 
 def add_parser(sub) -> None:

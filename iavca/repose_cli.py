@@ -18,21 +18,23 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+from .pipeline import DEFAULT_DEFORMER
 
 log = logging.getLogger(__name__)
 
-QUALITY_COLUMNS = ("inverted", "repaired_from", "SJ<0.2 %", "SJ p1", "min dihedral", "soft vol %", "rigidity mm", "soft in bone", "s")
+QUALITY_COLUMNS = ("inverted", "repaired_from", "SJ<0.2 %", "SJ p1", "min dihedral", "soft vol %", "rigidity mm", "soft in bone", "skin fix mm", "s")
 
 
 def _row(name: str, fr) -> list[str]:
     q = fr.quality
     return [name, str(q.n_inverted), str(fr.inverted_before_repair), f"{100 * q.share_sj_below_threshold:.2f}", f"{q.scaled_jacobian_p1:.3f}",
             f"{q.min_dihedral_deg:.2f}", f"{100 * q.soft_volume_change:+.2f}", f"{q.bone_rigidity_error_mm:.1e}", str(q.soft_nodes_inside_bone),
-            f"{fr.seconds:.2f}"]
+            f"{fr.skin_repair_mm:.1f}", f"{fr.seconds:.2f}"]
 
 
-def format_table(rows: list[list[str]]) -> str:
-    head = ["pose/frame", *QUALITY_COLUMNS]
+def format_table(rows: list[list[str]], head: list[str] | None = None) -> str:
+    """Right-aligned text columns under ``head`` (default: the per-pose quality columns)."""
+    head = head or ["pose/frame", *QUALITY_COLUMNS]
     widths = [max(len(r[k]) for r in [head, *rows]) for k in range(len(head))]
     return "\n".join("  ".join(c.rjust(w) for c, w in zip(r, widths)) for r in [head, *rows])
 
@@ -88,6 +90,7 @@ def cmd_repose(args: argparse.Namespace) -> int:
             label = name if not is_motion else f"{name}[{k}] t={times[k]:.3f}"
             rows.append(_row(label, fr))
             records.append({"pose": name, "frame": k, "time_s": times[k], "inverted_before_repair": fr.inverted_before_repair, "seconds": fr.seconds,
+                            "skin_repair_mm": fr.skin_repair_mm,
                             **fr.quality.to_dict()})
             if fr.quality.n_inverted:
                 failed.append(label)
@@ -122,7 +125,7 @@ def add_parser(sub) -> None:
     p.add_argument("--stride", type=int, default=1)
     p.add_argument("--start", type=float)
     p.add_argument("--end", type=float)
-    p.add_argument("--deformer", default="lbs+rbf")
+    p.add_argument("--deformer", default=DEFAULT_DEFORMER, help=f"a registered deformer (iavca plugins); default {DEFAULT_DEFORMER}")
     p.add_argument("--resolution", default="standard", help="for preset:NAME")
     p.add_argument("--osim", type=Path, help="use this skeleton instead of scaling the template")
     p.add_argument("--k", action="store_true", help="also write each pose as an LS-DYNA split deck")

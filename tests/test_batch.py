@@ -45,8 +45,8 @@ def _cases(out):
 def test_example_plan_parses(tmp_path):
     (tmp_path / "plan.toml").write_text(EXAMPLE_PLAN)
     cases = read_plan(tmp_path / "plan.toml")
-    assert [c.key for c in cases] == ["female_small__lbs-rbf__sitting", "female_small__lbs-rbf__squatting", "tall_man__lbs-rbf__sitting",
-                                      "tall_man__lbs-rbf__squatting"]
+    assert [c.key for c in cases] == ["female_small__dqs__sitting", "female_small__dqs__squatting", "tall_man__dqs__sitting",
+                                      "tall_man__dqs__squatting"]
     (tmp_path / "bad.toml").write_text('poses = ["sitting"]\n')
     with pytest.raises(InputError, match="no avatars"):
         read_plan(tmp_path / "bad.toml")

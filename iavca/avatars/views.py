@@ -42,3 +42,11 @@ def render_avatar(model: FEModel, path: str | Path, *, title: str = "", overwrit
               view_vector=(1, 0, 0), edges=False, zoom=1.7),
     ]
     return render_panels(panels, path, columns=4, panel_size=(420, 720), overwrite=overwrite, link_views=False)
+
+
+def render_thumbnail(model: FEModel, path: str | Path, *, title: str = "", overwrite: bool = False) -> Path:
+    """One small picture of the skin from the left side (the view that shows a pose best) into
+    the PNG ``path``: the tiles of a batch's contact sheet."""
+    skin = np.zeros(model.n_elements, int)
+    panel = Panel(title, model, skin, {0: "#e0ac8f"}, view_vector=(1, 0, 0.35), edges=False, zoom=1.5)
+    return render_panels([panel], path, columns=1, panel_size=(360, 540), overwrite=overwrite, link_views=False)
