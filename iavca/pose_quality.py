@@ -18,7 +18,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .model import FEModel
-from .quality import assess
+from .quality import assess, label_volumes
 from .segmentation import Segmentation
 from .transforms import SegmentTransforms
 
@@ -97,7 +97,7 @@ def assess_pose(
 ) -> PoseQuality:
     """Compare the deformed node positions (N, 3) of ``rest`` with the rest pose."""
     posed = rest.with_nodes(deformed_mm)
-    before, after = assess(rest, sj_threshold=sj_threshold), assess(posed, sj_threshold=sj_threshold)
+    after = assess(posed, sj_threshold=sj_threshold)
     bone = segmentation.node_is_bone
     ordered = transforms.reorder(segmentation.segments)
     expected = ordered.apply(segmentation.node_segment[bone], rest.nodes_mm[bone])
@@ -107,7 +107,7 @@ def assess_pose(
     inside = points_in_tets(posed.nodes_mm[soft_nodes], posed.nodes_mm, rest.tets[bone_tets])
     soft_tets = ~bone_tets
     v0, v1 = rest.volumes_mm3[soft_tets].sum(), posed.volumes_mm3[soft_tets].sum()
-    b, a = before.label_volumes_mm3, after.label_volumes_mm3
+    b, a = label_volumes(rest), after.label_volumes_mm3  # the rest's element volumes are cached
     return PoseQuality(
         n_inverted=after.n_inverted,
         n_degenerate=after.n_degenerate,

@@ -205,6 +205,14 @@ class QualityReport:
         return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
 
 
+def label_volumes(model: FEModel, volumes_mm3: np.ndarray | None = None) -> dict[str, float]:
+    """Tissue name -> summed signed element volume (mm^3), of ``volumes_mm3`` (M,) if given,
+    else the model's own (cached) element volumes."""
+    vol = model.volumes_mm3 if volumes_mm3 is None else volumes_mm3
+    per_label = np.bincount(np.searchsorted(model.label_ids, model.labels), weights=vol, minlength=len(model.label_ids))
+    return {model.label_name(label): float(v) for label, v in zip(model.label_ids.tolist(), per_label)}
+
+
 def assess(model: FEModel, *, sj_threshold: float = SJ_THRESHOLD) -> QualityReport:
     """Compute every metric of ``model`` and summarise them in a :class:`QualityReport`."""
     p = corners(model.nodes_mm, model.tets)
@@ -216,7 +224,6 @@ def assess(model: FEModel, *, sj_threshold: float = SJ_THRESHOLD) -> QualityRepo
 
     degenerate = np.abs(sj) < DEGENERATE_SCALED_JACOBIAN
     inverted = (vol < 0) & ~degenerate
-    per_label = np.bincount(np.searchsorted(model.label_ids, model.labels), weights=vol, minlength=len(model.label_ids))
     finite_ar = ar[np.isfinite(ar)]
     m = max(model.n_elements, 1)
     return QualityReport(
@@ -232,7 +239,7 @@ def assess(model: FEModel, *, sj_threshold: float = SJ_THRESHOLD) -> QualityRepo
         max_aspect_ratio=float(ar.max()) if ar.size else float("nan"),
         p99_aspect_ratio=float(np.percentile(finite_ar, 99)) if finite_ar.size else float("nan"),
         volume_mm3=float(vol.sum()),
-        label_volumes_mm3={model.label_name(l): float(v) for l, v in zip(model.label_ids.tolist(), per_label)},
+        label_volumes_mm3=label_volumes(model, vol),
     )
 
 
