@@ -127,7 +127,7 @@ def repair_frame(posed: FEModel, parts: Parts) -> np.ndarray:
     ``MAX_SKIN_MOVE_EDGES`` of their mean edge length. Bone nodes never move."""
     fixed = parts.segmentation.node_is_bone.copy()
     fixed[posed.boundary_nodes] = True
-    nodes = _untangle_free(posed, fixed, MAX_REPAIR_MOVE_EDGES, per_node=False)  # the per-node pass after the skin is freed
+    nodes = _untangle_free(posed, fixed, MAX_REPAIR_MOVE_EDGES)
     skin = np.zeros(posed.n_nodes, bool)
     skin[posed.boundary_nodes] = True
     loose = fixed.copy()
@@ -146,14 +146,12 @@ def repair_frame(posed: FEModel, parts: Parts) -> np.ndarray:
 
 
 def _untangle_free(posed: FEModel, fixed: np.ndarray, max_move_edges: float, *, origin: np.ndarray | None = None,
-                   skin: np.ndarray | None = None, per_node: bool = True) -> np.ndarray:
-    """Smoothing of the free nodes of inverted elements, then (``per_node``) per-node
-    untangling of the last few; a freed skin node ends at most ``max_move_edges`` from
-    ``origin`` (its deformed position)."""
+                   skin: np.ndarray | None = None) -> np.ndarray:
+    """Smoothing of the free nodes of inverted elements, then per-node untangling of the last
+    few; a freed skin node ends at most ``max_move_edges`` from ``origin`` (its deformed
+    position)."""
     smoothed = improve_quality(posed, fixed, threshold=1e-3, sweeps=30, n_random=8, max_move_edges=max_move_edges)
     nodes = smoothed.nodes_mm
-    if not per_node:
-        return nodes
     if 0 < smoothed.below_after <= MAX_UNTANGLED_ELEMENTS:  # the per-node solver is for the last few
         nodes = untangle_patches(posed.with_nodes(nodes), fixed, rounds=5)
     elif smoothed.below_after:

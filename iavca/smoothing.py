@@ -236,6 +236,9 @@ def improve_quality(model: FEModel, fixed: np.ndarray, *, threshold: float = 0.2
     return result
 
 
+#: :func:`untangle` stops when a round reduced the summed shortfall below the threshold by less
+#: than this fraction.
+MIN_ROUND_GAIN = 0.01
 #: The farthest :func:`untangle` moves a node, in mean edge lengths of its star.
 MAX_UNTANGLE_STEP = 0.5
 
@@ -251,8 +254,13 @@ def untangle(model: FEModel, fixed: np.ndarray, *, rounds: int = 10, threshold: 
     nodes = model.nodes_mm.copy()
     tets = model.tets
     adj = model.node_elements
+    previous = np.inf
     for _ in range(rounds):
         sj = scaled_jacobians(nodes, tets)
+        shortfall = float(np.maximum(threshold - sj, 0.0).sum())
+        if shortfall > (1.0 - MIN_ROUND_GAIN) * previous:  # the last round gained (almost) nothing
+            break
+        previous = shortfall
         candidates = np.unique(tets[sj < threshold])
         candidates = candidates[~fixed[candidates]]
         if not candidates.size:

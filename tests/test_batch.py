@@ -21,6 +21,7 @@ deformers = ["lbs"]
 poses = ["sitting", "standing"]
 [outputs]
 vtu = true
+png = true
 [[avatars]]
 preset = "female_small"
 [[avatars]]
@@ -67,6 +68,10 @@ def test_small_plan_runs_and_resumes(tmp_path, cluster):
     with open(out / "summary.csv") as fh:
         assert len(list(csv.DictReader(fh))) == 4
     assert (out / "summary.png").stat().st_size > 1000
+    import matplotlib.pyplot as plt
+
+    sheet = plt.imread(out / "contact_sheet.png")  # 2 avatars x 2 poses of 2.4 x 3.9 in at 110 dpi
+    assert sheet.shape[:2] == (858, 528) and sheet[..., :3].std() > 0.05
     stamp = {n: os.stat(out / "cases" / n / "case.json").st_mtime_ns for n in _cases(out)}
     start = time.perf_counter()
     rows, failed = run_batch(plan, out, client=client, progress=False)  # resume: nothing to do

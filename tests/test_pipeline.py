@@ -42,3 +42,10 @@ def test_xdmf_series_shares_topology_and_reads_back(tmp_path):
     grids = doc.findall(".//Grid[@GridType='Uniform']")
     assert [g.find("Time").get("Value") for g in grids] == ["0", "0.1", "0.2"]
     assert grids[1].find("Topology").get("Reference") == "XML"
+    import meshio  # a second independent reader: meshio's XDMF time-series reader
+
+    with meshio.xdmf.TimeSeriesReader(str(tmp_path / "m.xdmf")) as reader:
+        points, cells = reader.read_points_cells()
+        steps = [reader.read_data(k) for k in range(reader.num_steps)]
+    assert cells[0].type == "tetra" and np.array_equal(cells[0].data, tets) and np.allclose(points, frames[0])
+    assert [t for t, _, _ in steps] == [0.0, 0.1, 0.2] and all(np.array_equal(cd["label"][0], [7]) for _, _, cd in steps)
