@@ -45,7 +45,7 @@ MAX_SKIN_MOVE_EDGES = 1.0
 #: Rounds of freeing the skin around the elements still inverted.
 SKIN_ROUNDS = 1
 #: The per-node untangling (Nelder-Mead, ~15 ms a node) runs only for this few elements.
-MAX_UNTANGLED_ELEMENTS = 300
+MAX_UNTANGLED_ELEMENTS = 1500
 
 
 @dataclass(frozen=True)

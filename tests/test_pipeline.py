@@ -49,3 +49,27 @@ def test_xdmf_series_shares_topology_and_reads_back(tmp_path):
         steps = [reader.read_data(k) for k in range(reader.num_steps)]
     assert cells[0].type == "tetra" and np.array_equal(cells[0].data, tets) and np.allclose(points, frames[0])
     assert [t for t, _, _ in steps] == [0.0, 0.1, 0.2] and all(np.array_equal(cd["label"][0], [7]) for _, _, cd in steps)
+
+
+def test_quality_gate_untangles_walking_and_moves_skin_only_a_little(tmp_path):
+    """male_average (small) walking with the default deformer: the deformer leaves inverted
+    elements, the gate none; bones stay exactly where the deformer put them, and freed skin
+    nodes move at most about one edge length."""
+    from iavca.avatars.make import make
+    from iavca.pipeline import pose_frames, prepare
+    from iavca.smoothing import mean_edge_lengths
+
+    model = make(preset="male_average", resolution="small")
+    rep = prepare(model, tmp_path)
+    _, frames = pose_frames(rep.skeleton, "walking")
+    values = frames[0].values
+    deformed = rep.deformer.deform(rep.mapper.map(rep.skeleton.forward_kinematics(values)).transforms)
+    result = rep.pose(values, "walking")
+    assert result.inverted_before_repair > 0 and result.quality.n_inverted == 0
+    bone = rep.parts.segmentation.node_is_bone
+    assert np.array_equal(result.nodes_mm[bone], deformed[bone])
+    skin = model.boundary_nodes
+    moved = np.linalg.norm(result.nodes_mm[skin] - deformed[skin], axis=1)
+    assert 0.0 < result.skin_repair_mm == moved.max()
+    assert result.skin_repair_mm <= 1.0 * mean_edge_lengths(model.with_nodes(deformed)).max()
+    assert np.count_nonzero(moved) < 0.02 * skin.size  # only around the folds
