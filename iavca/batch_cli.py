@@ -31,14 +31,14 @@ def summary_table(rows: list[dict]) -> str:
     """The batch's summary rows as a text table (worst figures per case)."""
     from .repose_cli import format_table
 
-    def pct(value) -> str:
-        return f"{100 * float(value):.2f}" if value not in ("", None) else ""
+    def number(row: dict, key: str, spec: str, scale: float = 1.0) -> str:
+        value = row.get(key)
+        return "" if value in ("", None) else format(scale * float(value), spec)
 
     head = ["case", "inverted", "SJ<0.2 %", "min SJ", "soft vol %", "rigidity mm", "s", "error"]
-    body = [[r["case"], str(r.get("inverted", "")), pct(r.get("share_sj_below_0_2")),
-             f"{float(r['min_scaled_jacobian']):.3f}" if r.get("min_scaled_jacobian") not in ("", None) else "",
-             pct(r.get("soft_volume_change")), f"{float(r['bone_rigidity_error_mm']):.1e}" if r.get("bone_rigidity_error_mm") not in ("", None) else "",
-             f"{float(r['seconds']):.1f}" if r.get("seconds") not in ("", None) else "", (r.get("error") or "")[:60]] for r in rows]
+    body = [[r["case"], str(r.get("inverted", "")), number(r, "share_sj_below_0_2", ".2f", 100), number(r, "min_scaled_jacobian", ".3f"),
+             number(r, "soft_volume_change", ".2f", 100), number(r, "bone_rigidity_error_mm", ".1e"), number(r, "seconds", ".1f"),
+             (r.get("error") or "")[:60]] for r in rows]
     return format_table(body, head)
 
 

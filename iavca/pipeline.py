@@ -35,15 +35,13 @@ log = logging.getLogger(__name__)
 
 BODY_DENSITY_KG_PER_L = 1.01
 #: The deformer used unless one is named: the one with the fewest inverted elements in the
-#: report's 16 case studies (docs/pipeline.md, "Choice of the default deformer").
+#: report's 16 case studies (measured in docs/deformers.md, "Weights (Eq. 4)").
 DEFAULT_DEFORMER = "dqs"
 #: The repair moves no node farther than this many of its mean edge lengths.
 MAX_REPAIR_MOVE_EDGES = 1.0
 #: Skin nodes of elements still inverted with the skin fixed move at most this many of their
 #: mean edge lengths (the skin stays where skinning put it to within a few millimetres).
 MAX_SKIN_MOVE_EDGES = 1.0
-#: Rounds of freeing the skin around the elements still inverted.
-SKIN_ROUNDS = 1
 #: The per-node untangling (Nelder-Mead, ~15 ms a node) runs only for this few elements.
 MAX_UNTANGLED_ELEMENTS = 1500
 
@@ -128,21 +126,19 @@ def repair_frame(posed: FEModel, parts: Parts) -> np.ndarray:
     fixed = parts.segmentation.node_is_bone.copy()
     fixed[posed.boundary_nodes] = True
     nodes = _untangle_free(posed, fixed, MAX_REPAIR_MOVE_EDGES)
+    left = np.flatnonzero(scaled_jacobians(nodes, posed.tets) <= 0.0)
+    if not left.size:
+        return nodes
     skin = np.zeros(posed.n_nodes, bool)
     skin[posed.boundary_nodes] = True
+    around = np.unique(posed.tets[left])
+    freed = around[skin[around] & ~parts.segmentation.node_is_bone[around]]  # bone nodes never move
+    if not freed.size:
+        return nodes
     loose = fixed.copy()
-    for _ in range(SKIN_ROUNDS):
-        left = np.flatnonzero(scaled_jacobians(nodes, posed.tets) <= 0.0)
-        if not left.size:
-            break
-        around = np.unique(posed.tets[left])
-        freed = around[skin[around] & loose[around]]
-        if not freed.size:
-            break
-        loose[freed] = False
-        log.info("repair: %d elements still inverted with their skin fixed; freeing %d skin nodes around them", left.size, freed.size)
-        nodes = _untangle_free(posed.with_nodes(nodes), loose, MAX_SKIN_MOVE_EDGES, origin=posed.nodes_mm, skin=np.flatnonzero(skin & ~loose))
-    return nodes
+    loose[freed] = False
+    log.info("repair: %d elements still inverted with their skin fixed; freeing %d skin nodes around them", left.size, freed.size)
+    return _untangle_free(posed.with_nodes(nodes), loose, MAX_SKIN_MOVE_EDGES, origin=posed.nodes_mm, skin=freed)
 
 
 def _untangle_free(posed: FEModel, fixed: np.ndarray, max_move_edges: float, *, origin: np.ndarray | None = None,

@@ -28,6 +28,7 @@ from .model import FEModel
 
 log = logging.getLogger(__name__)
 
+
 def stiffness(model: FEModel) -> sp.csr_matrix:
     """(N, N) linear finite-element Laplacian (stiffness matrix) of the rest mesh: entry (a, b)
     sums ``V_t grad(phi_a) . grad(phi_b)`` over the elements t sharing nodes a and b (mm).
@@ -62,9 +63,10 @@ def harmonic_weights(model: FEModel, node_segment: np.ndarray, free: np.ndarray,
         return segs, weights
     lap = stiffness(model)
     outer = np.flatnonzero(~free)
-    coupling = lap[inner][:, outer]  # (F, D)
+    rows = lap[inner]
+    coupling = rows[:, outer]  # (F, D)
     touched = np.unique(node_segment[outer][np.unique(coupling.indices)])
-    system = lap[inner][:, inner].tocsc()
+    system = rows[:, inner].tocsc()
     isolated = np.asarray(abs(coupling).sum(axis=1)).ravel() == 0
     if isolated.any():
         # a connected piece of region nodes with no boundary node: pin it to its segment

@@ -9,6 +9,7 @@ from iavca.avatars.store import load
 from iavca.examples import figure9
 from iavca.parts import segment
 from iavca.quality import scaled_jacobians
+from iavca.segmentation import SegmentationError
 from iavca.skinning import SkinningPlan, lbs
 from iavca.transforms import RigidTransform, SegmentTransforms
 from iavca.weights import harmonic_weights
@@ -84,3 +85,14 @@ def test_skinning_plan_blends_three_influences_like_lbs():
                                                 ("a", "b", "c"))
     expected = lbs(points, segs, w, transforms)
     assert np.allclose(SkinningPlan.build(points, segs, w).apply(transforms), expected, atol=1e-9)
+
+
+def test_influences_of_the_wrong_shape_are_refused(small):
+    _, _, parts = small
+    seg = parts.segmentation
+    with pytest.raises(SegmentationError, match=r"influences and influence_weights must have the same shape"):
+        type(seg)(seg.segments, seg.node_segment, seg.node_is_bone, seg.node_region, seg.regions, influences=seg.influences[:-1],
+                  influence_weights=seg.influence_weights[:-1])
+    with pytest.raises(SegmentationError, match=r"got \(\d+, 3\) and \(\d+, 2\)"):
+        type(seg)(seg.segments, seg.node_segment, seg.node_is_bone, seg.node_region, seg.regions, influences=seg.influences,
+                  influence_weights=seg.influence_weights[:, :2])
