@@ -103,6 +103,15 @@ def test_cli_make_and_show(female_small, tmp_path, capsys):
     assert "nobody" in capsys.readouterr().err
 
 
-def test_mesher_region_labels_undo_the_depth_split():
-    labels = np.array([1, 2, 3, 10, 54])
-    assert anatomy.mesher_regions(labels).tolist() == [3, 3, 3, 10, 54]
+def test_mesher_region_labels_undo_the_depth_split_and_the_labelled_regions():
+    labels = np.array([1, 2, 3, 10, 54, 14, 42])  # skin, fat, muscle, skull, mediastinum, disc, lung
+    assert anatomy.mesher_regions(labels).tolist() == [3, 3, 3, 10, 3, 14, 42]
+
+
+def test_labels_only_regions_take_only_soft_elements():
+    from iavca.avatars.primitives import Ellipsoid
+
+    mediastinum = anatomy.Structure("Thoracic_cavity", Ellipsoid(np.zeros(3), np.array([10.0, 5.0, 10.0])), labels_only=True)
+    centroids = np.array([[0.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 20.0, 0.0]])
+    labels = np.array([3, 44, 3])  # muscle inside, heart inside, muscle outside
+    assert anatomy.label_regions(labels, centroids, [mediastinum], soft_label=3).tolist() == [54, 44, 3]

@@ -13,7 +13,7 @@ from iavca.joint_centres import joint_centres_from_bones, sphere_fit
 from iavca.model import connected_pieces
 from iavca.parts import rename_labels, segment
 
-MULTI_PIECE = {"Vertebrae", "Intervertebral_disc"}  # one piece per spinal level, each its own body
+MULTI_PIECE = {"Vertebrae", "Intervertebral_disc", "Ribs"}  # one piece per spinal level, each its own body; the two hemithoraces' ribs
 
 
 @pytest.fixture(scope="module")
@@ -59,6 +59,10 @@ def test_invariants(small, parts):
             assert _components(model.tets[parts.element_part == k], model.n_nodes) == 1, name
             assert len(np.unique(seg.node_segment[nodes])) == 1, name
     assert _components(model.tets[parts.element_part == parts.names.index("Vertebrae")], model.n_nodes) == 24
+    assert _components(model.tets[parts.element_part == parts.names.index("Intervertebral_disc")], model.n_nodes) == 25
+    ribs = parts.names.index("Ribs")
+    assert _components(model.tets[parts.element_part == ribs], model.n_nodes) == 2  # left and right, one body (thorax)
+    assert len(np.unique(seg.node_segment[np.unique(model.tets[parts.element_part == ribs])])) == 1
     regions = {r.name: r for r in seg.regions}
     joints = {f"{j}_{s}" for j in ("Hip", "Knee", "Ankle", "Shoulder", "Elbow", "Wrist") for s in "LR"}
     levels = {f"spine_{lv}" for lv in ("L5_S1", "L4_L5", "L3_L4", "L2_L3", "L1_L2", "T12_L1", "C7_T1", "C0_C1")}

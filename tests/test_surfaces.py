@@ -80,3 +80,18 @@ def test_anatomy_is_placed_inside_the_body_with_every_label():
     assert np.all(depth < -anatomy.CLEARANCE_MM)  # every structure starts inside the skin
     femur = next(s for s in structures if s.name == "Femur_R").shape
     assert np.allclose(femur.points[0], joint_centres(body, assets)["hip_r"])  # the femoral head on the hip centre
+    # organs of plausible size for this 55 L body (ICRP 89 adults, scaled: lungs ~1.3 L each with
+    # air, heart ~0.6 L with blood, brain ~1.2 L, liver ~1.4 L): nominal ellipsoids reach at least half
+    litres = {}
+    for st in structures:
+        if isinstance(st.shape, Ellipsoid):
+            litres[st.name] = litres.get(st.name, 0.0) + 4.0 / 3.0 * np.pi * float(np.prod(st.shape.semi_axes)) / 1e6
+    for name, at_least in {"Lung_L": 0.65, "Lung_R": 0.65, "Heart": 0.25, "Brain": 0.6, "Liver": 0.6, "Intestines": 0.8, "Kidney_L": 0.08}.items():
+        assert litres[name] >= at_least, name
+    # a structure held inside another lies wholly inside it (sampled surface points)
+    rng = np.random.default_rng(0)
+    for child in (s for s in structures if s.parent):
+        parents = [s.shape for s in structures if s.name == child.parent]
+        d = rng.normal(size=(500, 3))
+        points = child.shape.centre + (d / np.linalg.norm(d, axis=1, keepdims=True) * child.shape.semi_axes) @ child.shape.axes.T
+        assert any(p.contains(points).all() for p in parents), child.name

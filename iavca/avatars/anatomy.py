@@ -18,12 +18,43 @@ import numpy as np
 
 from ..data import package_toml
 from ..errors import IavcaError
+from .bodies import enclosed_volume_mm3
+from .packing import SkinDepth, Space, largest_ellipsoid
 from .primitives import Ellipsoid, Tube
 from .surface import self_intersections
 
 log = logging.getLogger(__name__)
 
+#: Every structure's surface at least this far inside the skin (:func:`fit`'s default; a coarse
+#: mesh asks for more, ``resolutions.toml``).
 CLEARANCE_MM = 3.0
+#: Half heights of the vertebral bodies and of the discs, in level spacings (soft tissue between:
+#: discs are surfaces, so that each is one piece, found by the joint-centre and part rules).
+VERTEBRA_HALF_HEIGHT = 0.29
+DISC_HALF_HEIGHT = 0.10
+#: The spinal cord's axis behind the vertebral bodies' back at T12/L1, C7/T1 and C4 (mm): the
+#: canal between (the back of the standard body is only ~21 mm behind the T12 body).
+CORD_BEHIND_BODIES_MM = (8.5, 10.0, 8.0)
+#: Chest wall (skin, fat, pectoral and serratus muscles) outside the ribs.
+RIB_CAGE_CLEARANCE_MM = 15.0
+#: Thickness of the rib layer around each lung (at least the resolution's ``min_layer_mm``).
+RIB_SHELL_MM = 9.0
+#: The hemithoraces keep this far from the mid-sagittal plane (the mediastinum between them).
+MEDIASTINUM_HALF_WIDTH_MM = 28.0
+#: Share of each semi-axis of the mediastinum taken by the heart, and the mediastinum's largest
+#: volume (the heart of the ICRP 89 reference adults, 0.33 / 0.25 kg plus 0.5 / 0.37 kg of
+#: blood, is about 0.7 L).
+HEART_FILL = 0.9
+MEDIASTINUM_MAX_MM3 = 1.1e6
+#: Scalp over the cranium, the cranium's lowest point above the C0/C1 centre, cranial bone.
+SCALP_MM = 6.0
+SKULL_BASE_ABOVE_C0_MM = 12.0
+SKULL_BONE_MM = 8.0  # at least the resolution's ``min_layer_mm``
+#: Abdominal wall (skin, fat, muscle) in front of the abdominal organs.
+ABDOMINAL_WALL_MM = 18.0
+#: The body volume the reference organ sizes of ``abdomen.toml`` are for (mm^3).
+REFERENCE_BODY_MM3 = 70e6
+_UP, _FRONT = np.array([0.0, 1.0, 0.0]), np.array([0.0, 0.0, 1.0])
 
 
 class AnatomyError(IavcaError):
@@ -40,21 +71,38 @@ def label_ids() -> dict[str, int]:
 
 #: Skin, subcutaneous fat and muscle: one mesher region, split by depth after meshing.
 DEPTH_SPLIT_LABELS = (1, 2, 3)
-
-
 def mesher_regions(labels: np.ndarray) -> np.ndarray:
-    """(M,) labels with the depth split undone (skin and fat back to muscle): the regions whose
-    interfaces are real surfaces, for :func:`iavca.smoothing.interface_normals`."""
-    return np.where(np.isin(labels, DEPTH_SPLIT_LABELS), DEPTH_SPLIT_LABELS[-1], labels)
+    """(M,) labels with the depth split and the labelled regions undone (back to muscle): the
+    regions whose interfaces are real surfaces, for :func:`iavca.smoothing.interface_normals`."""
+    regions = [int(k) for k, v in tissue_table()["labels"].items() if v.get("labels_only")]
+    return np.where(np.isin(labels, (*DEPTH_SPLIT_LABELS, *regions)), DEPTH_SPLIT_LABELS[-1], labels)
+
+
+def label_regions(labels: np.ndarray, centroids_mm: np.ndarray, regions: list[Structure], soft_label: int) -> np.ndarray:
+    """(M,) labels with the ``soft_label`` elements whose centroid (M, 3) lies inside a
+    labels-only structure given its tissue."""
+    ids = label_ids()
+    out = labels.copy()
+    for r in regions:
+        out[(out == soft_label) & r.shape.contains(centroids_mm)] = ids[r.name]
+    return out
 
 
 @dataclass(frozen=True, eq=False)
 class Structure:
-    """One closed piece of anatomy: tissue name, primitive, and the structure it lies inside."""
+    """One closed piece of anatomy: tissue name, primitive, and the structure it lies inside.
+
+    ``layer_mm``: the thinnest layer of tissue the surface bounds (a shell of bone around a
+    cavity), which sets its edge length like a thin structure's thickness does.
+    ``labels_only``: no mesher surface; after meshing, the soft-tissue elements whose centroid
+    lies inside take this tissue (a region with no real boundary, like the mediastinum).
+    """
 
     name: str
     shape: Tube | Ellipsoid
     parent: str | None = None
+    layer_mm: float | None = None
+    labels_only: bool = False
 
     def shrunk(self, factor: float, *, ends: tuple[bool, bool] = (True, True)) -> Structure:
         """Smaller by ``factor``: an ellipsoid on every axis; a tube thinner and, if straight,
@@ -86,8 +134,10 @@ class Structure:
         raise AnatomyError(f"no point of {self.name} lies outside the structures inside it ({', '.join(c.name for c in children)})")
 
     def edge_mm(self, edge_mm: float, min_edge_mm: float) -> float:
-        """Surface edge length for this structure: ``edge_mm``, finer for thin structures."""
-        return float(min(edge_mm, max(min_edge_mm, 0.9 * self.shape.thickness_mm)))
+        """Surface edge length for this structure: ``edge_mm``, finer for thin structures and
+        thin layers."""
+        thin = min(self.shape.thickness_mm, self.layer_mm or np.inf)
+        return float(min(edge_mm, max(min_edge_mm, 0.9 * thin)))
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -107,6 +157,12 @@ def _section(skin: np.ndarray, y: float, half_width_limit: float) -> tuple[float
     return float(np.abs(band[:, 0]).max()), float(0.5 * (band[:, 2].max() + band[:, 2].min())), float(0.5 * np.ptp(band[:, 2]))
 
 
+def _polydata(vertices: np.ndarray, triangles: np.ndarray):
+    import pyvista as pv
+
+    return pv.PolyData(vertices, np.hstack([np.full((len(triangles), 1), 3), triangles]).ravel())
+
+
 def _deepest(skin: np.ndarray, skin_f: np.ndarray, box: list[tuple[float, float]], step: float = 4.0) -> np.ndarray:
     """The point of a grid over ``box`` ((x0, x1), (y0, y1), (z0, z1)) deepest inside the skin."""
     import pyvista as pv
@@ -118,8 +174,10 @@ def _deepest(skin: np.ndarray, skin_f: np.ndarray, box: list[tuple[float, float]
     return grid[int(np.argmin(depth))]
 
 
-def place(joints: dict[str, np.ndarray], heads: dict[str, np.ndarray], skin: np.ndarray, skin_f: np.ndarray) -> list[Structure]:
-    """Every structure for a body with these joint centres, rig bone heads and skin (mm)."""
+def place(joints: dict[str, np.ndarray], heads: dict[str, np.ndarray], skin: np.ndarray, skin_f: np.ndarray, *, min_layer_mm: float = 0.0) -> list[Structure]:
+    """Every structure for a body with these joint centres, rig bone heads and skin (mm); bone
+    shells (ribs, cranium) are at least ``min_layer_mm`` thick (a coarse mesh needs them
+    thicker than the anatomy)."""
     j = {k: np.asarray(v, float) for k, v in joints.items()}
     up, front = np.array([0.0, 1.0, 0.0]), np.array([0.0, 0.0, 1.0])
     out: list[Structure] = []
@@ -150,7 +208,7 @@ def place(joints: dict[str, np.ndarray], heads: dict[str, np.ndarray], skin: np.
     hips = 0.5 * (j["hip_l"] + j["hip_r"])
     half_hips = 0.5 * abs(j["hip_l"][0] - j["hip_r"][0])
     out.append(Structure("Pelvis", Ellipsoid(hips + 48.0 * up - 15.0 * front, np.array([half_hips - 30.0, 45.0, 50.0]))))
-    out.append(Structure("Bladder", Ellipsoid(hips - 10.0 * up + 55.0 * front, np.array([28.0, 22.0, 18.0]))))
+    out.append(Structure("Bladder", Ellipsoid(hips - 5.0 * up + 62.0 * front, np.array([38.0, 28.0, 30.0]))))
 
     lumbar = [j[k] for k in ("L5_S1", "L4_L5", "L3_L4", "L2_L3", "L1_L2", "T12_L1")]
     thoracic = [j["T12_L1"] + (j["C7_T1"] - j["T12_L1"]) * t for t in np.linspace(0, 1, 13)[1:]]
@@ -161,57 +219,91 @@ def place(joints: dict[str, np.ndarray], heads: dict[str, np.ndarray], skin: np.
         below = levels[k] - levels[k - 1] if k else levels[1] - levels[0]
         axis = _unit(below)
         spacing = float(np.linalg.norm(below))
-        out.append(Structure("Intervertebral_disc", Ellipsoid(levels[k], np.array([0.9 * widths[k], 0.10 * spacing, 0.8 * widths[k]]), _frame(axis, front))))
+        out.append(Structure("Intervertebral_disc", Ellipsoid(levels[k], np.array([0.9 * widths[k], DISC_HALF_HEIGHT * spacing, 0.8 * widths[k]]), _frame(axis, front))))
         if k + 1 < len(levels):
             upper = levels[k + 1] - levels[k]
-            out.append(Structure("Vertebrae", Ellipsoid(0.5 * (levels[k] + levels[k + 1]), np.array([widths[k], 0.29 * np.linalg.norm(upper), 0.85 * widths[k]]), _frame(upper, front))))
-    cord = np.array([levels[5], levels[17], levels[-3]]) - front * (widths[[5, 17, -3]] * 0.85 + 8.0)[:, None]
-    out.append(Structure("Spinal_cord", Tube(cord, 3.5)))
+            out.append(Structure("Vertebrae", Ellipsoid(0.5 * (levels[k] + levels[k + 1]), np.array([widths[k], VERTEBRA_HALF_HEIGHT * np.linalg.norm(upper), 0.85 * widths[k]]),
+                                                        _frame(upper, front))))
+    cord = np.array([levels[5], levels[17], levels[-3]]) - front * (widths[[5, 17, -3]] * 0.85 + np.array(CORD_BEHIND_BODIES_MM))[:, None]
+    out.append(Structure("Spinal_cord", Tube(cord, 4.0)))  # ~8 mm across (the cord, not its canal)
 
-    limit = half_hips + 60.0
-    y_low, y_high = j["T12_L1"][1] + 15.0, j["C7_T1"][1] - 55.0
-    hw, zc, hd = _section(skin, 0.5 * (y_low + y_high), limit)
-    spine_front = float(max(levels[6:18, 2] + widths[6:18] * 0.85)) + 6.0  # the thoracic bodies' front
-    front_skin = zc + hd
-    depth = 0.5 * (front_skin - 16.0 - spine_front)
-    cage_centre = np.array([0.0, 0.5 * (y_low + y_high), spine_front + depth])
-    outer = np.array([hw - 40.0, 0.5 * (y_high - y_low), depth])
-    out.append(Structure("Ribs", Ellipsoid(cage_centre, outer)))
-    inner = outer - 11.0  # the rib cage is an 11 mm shell around the thoracic cavity
-    out.append(Structure("Thoracic_cavity", Ellipsoid(cage_centre, inner), parent="Ribs"))
-    for side, sign in (("L", 1.0), ("R", -1.0)):
-        out.append(Structure(f"Lung_{side}", Ellipsoid(cage_centre + np.array([sign * 0.52 * inner[0], 0.05 * inner[1], -0.1 * inner[2]]), inner * np.array([0.40, 0.80, 0.70])),
-                             parent="Thoracic_cavity"))
-    out.append(Structure("Heart", Ellipsoid(cage_centre + np.array([0.05 * inner[0], -0.45 * inner[1], 0.40 * inner[2]]), np.array([0.14 * inner[0], 0.24 * inner[1], 0.30 * inner[2]])),
-                         parent="Thoracic_cavity"))
-    out.append(Structure("Trachea", Tube(np.array([j["C7_T1"] + 38.0 * front + 25.0 * up, np.array([0.0, y_high + 14.0, cage_centre[2]])]), 7.0)))
-
-    y_ab = 0.5 * (j["L3_L4"][1] + j["T12_L1"][1])
-    aw, zab, ad = _section(skin, y_ab, half_hips + 40.0)
-    t12 = j["T12_L1"][1]
-    out.append(Structure("Liver", Ellipsoid(np.array([-0.38 * aw, t12 - 22.0, zab + 0.25 * ad]), np.array([0.38 * aw, 38.0, 0.45 * ad]))))
-    out.append(Structure("Stomach", Ellipsoid(np.array([0.40 * aw, t12 - 25.0, zab + 0.35 * ad]), np.array([0.25 * aw, 32.0, 0.28 * ad]))))
-    out.append(Structure("Spleen", Ellipsoid(np.array([0.62 * aw, t12 + 5.0, zab - 0.25 * ad]), np.array([0.10 * aw, 30.0, 0.14 * ad]))))
-    out.append(Structure("Pancreas", Ellipsoid(np.array([0.12 * aw, j["L2_L3"][1] - 5.0, zab + 0.10 * ad]), np.array([0.22 * aw, 10.0, 0.09 * ad]))))
-    for side, sign in (("L", 1.0), ("R", -1.0)):
-        out.append(Structure(f"Kidney_{side}", Ellipsoid(np.array([sign * 0.45 * aw, j["L2_L3"][1], zab - 0.45 * ad]), np.array([0.11 * aw, 45.0, 0.14 * ad]))))
-    gut_top, gut_bottom = j["L2_L3"][1] - 40.0, hips[1] + 70.0
-    out.append(Structure("Intestines", Ellipsoid(np.array([0.0, 0.5 * (gut_top + gut_bottom), zab + 0.35 * ad]), np.array([0.55 * aw, 0.5 * (gut_top - gut_bottom), 0.35 * ad]))))
+    body_scale = (enclosed_volume_mm3(skin, skin_f) / REFERENCE_BODY_MM3) ** (1.0 / 3.0)
+    surface = SkinDepth(skin, skin_f, (j["hip_l"][1], float(skin[:, 1].max())), half_width_mm=half_hips + 90.0)
+    spine = tuple(s.shape for s in out if s.name in ("Vertebrae", "Intervertebral_disc", "Spinal_cord"))
+    girdle = tuple(s.shape for s in out if s.name.startswith(("Scapula", "Clavicle", "Humerus")))
+    out += _thorax(j, surface, spine, girdle, max(RIB_SHELL_MM, min_layer_mm))
+    thorax = tuple(s.shape for s in out if s.name in ("Ribs", "Heart"))
+    out += _abdomen(j, surface, spine + thorax + tuple(s.shape for s in out if s.name in ("Pelvis", "Bladder")), body_scale)
 
     c0 = j["C0_C1"]
     crown = float(skin[:, 1].max())
     sw, zs, sd = _section(skin, 0.5 * (c0[1] + crown) + 20.0, 200.0)
-    skull_centre = np.array([0.0, 0.5 * (c0[1] + crown) + 22.0, zs - 5.0])
-    skull = np.array([sw - 12.0, 0.5 * (crown - c0[1]) - 40.0, sd - 14.0])
-    out.append(Structure("Skull", Ellipsoid(skull_centre, skull)))
-    out.append(Structure("Brain", Ellipsoid(skull_centre + np.array([0.0, 6.0, -4.0]), skull - 12.0), parent="Skull"))
     # the mandible is a short bar across the deepest point of the chin; the teeth sit at the
     # deepest point between the mouth and the skull base
     jaw = _deepest(skin, skin_f, [(0.0, 0.0), (c0[1] - 60.0, c0[1] - 5.0), (c0[2] + 35.0, c0[2] + 120.0)])
-    mandible = np.array([jaw + np.array([-0.25 * sw, 6.0, -12.0]), jaw, jaw + np.array([0.25 * sw, 6.0, -12.0])])
-    out.append(Structure("Mandible", Tube(mandible, 6.0)))
+    mandible = Structure("Mandible", Tube(np.array([jaw + np.array([-0.25 * sw, 6.0, -12.0]), jaw, jaw + np.array([0.25 * sw, 6.0, -12.0])]), 6.0))
     teeth = _deepest(skin, skin_f, [(0.0, 0.0), (jaw[1] + 8.0, c0[1] + 15.0), (c0[2] + 25.0, c0[2] + 110.0)])
-    out.append(Structure("Teeth", Ellipsoid(teeth, np.array([16.0, 5.0, 9.0]))))
+    teeth = Structure("Teeth", Ellipsoid(teeth, np.array([16.0, 5.0, 9.0])))
+    # the cranium: the largest ellipsoid under the scalp above the skull base, clear of the jaw
+    space = Space(surface, SCALP_MM, (*spine, mandible.shape, teeth.shape), box=(None, (c0[1] + SKULL_BASE_ABOVE_C0_MM, np.inf), None))
+    skull = _required(largest_ellipsoid(space), "Skull")
+    bone_mm = max(SKULL_BONE_MM, min_layer_mm)
+    out.append(Structure("Skull", skull, layer_mm=bone_mm))
+    out.append(Structure("Brain", Ellipsoid(skull.centre, skull.semi_axes - bone_mm, skull.axes), parent="Skull", layer_mm=bone_mm))
+    out += [mandible, teeth]
+    return out
+
+
+def _required(shape: Ellipsoid | None, name: str) -> Ellipsoid:
+    if shape is None:
+        raise AnatomyError(f"there is no room for {name} in this body")
+    return shape
+
+
+def _thorax(j: dict[str, np.ndarray], surface: SkinDepth, spine: tuple, girdle: tuple, shell_mm: float) -> list[Structure]:
+    """Each hemithorax is the largest ellipsoid lateral of the mediastinum, between the
+    diaphragm (below T12/L1) and the thoracic inlet (below C7/T1), clear of the spine and the
+    shoulder girdle and ``RIB_CAGE_CLEARANCE_MM`` under the skin: its outer ``shell_mm`` are
+    the ribs, the lung fills the rest. The mediastinum, the largest ellipsoid between the two in
+    front of the spine, is soft tissue (``Thoracic_cavity``, labels only) around the heart."""
+    t12, c7 = j["T12_L1"], j["C7_T1"]
+    y_box = (t12[1] - 20.0, c7[1] - 35.0)
+    space = Space(surface, RIB_CAGE_CLEARANCE_MM, (*spine, *girdle), box=((MEDIASTINUM_HALF_WIDTH_MM, np.inf), y_box, None))
+    left = _required(largest_ellipsoid(space), "Ribs")
+    out: list[Structure] = []
+    for sign, lung in ((1.0, "Lung_L"), (-1.0, "Lung_R")):
+        side = Ellipsoid(left.centre * np.array([sign, 1.0, 1.0]), left.semi_axes, left.axes)
+        out.append(Structure("Ribs", side, layer_mm=shell_mm))
+        out.append(Structure(lung, Ellipsoid(side.centre, side.semi_axes - shell_mm, side.axes), parent="Ribs", layer_mm=shell_mm))
+    ribs = tuple(s.shape for s in out if s.name == "Ribs")
+    space = Space(surface, RIB_CAGE_CLEARANCE_MM, (*spine, *girdle, *ribs), box=(None, y_box, None))
+    mediastinum = _required(largest_ellipsoid(space, volume_cap_mm3=MEDIASTINUM_MAX_MM3), "Heart")
+    out.append(Structure("Thoracic_cavity", mediastinum, labels_only=True))
+    out.append(Structure("Heart", Ellipsoid(mediastinum.centre, mediastinum.semi_axes * HEART_FILL, mediastinum.axes)))
+    out.append(Structure("Trachea", Tube(np.array([c7 + 38.0 * _FRONT + 25.0 * _UP, np.array([0.0, y_box[1] + 14.0, mediastinum.centre[2]])]), 7.0)))
+    return out
+
+
+def _abdomen(j: dict[str, np.ndarray], surface: SkinDepth, placed: tuple, scale: float) -> list[Structure]:
+    """Kidneys, spleen and pancreas of reference size (``abdomen.toml``, scaled by the body's
+    size) at their levels; liver, stomach and intestines each the largest ellipsoid of at most
+    its reference volume in its quadrant, ``ABDOMINAL_WALL_MM`` under the skin, clear of what is
+    already placed."""
+    table = package_toml("iavca.avatars", "abdomen.toml")
+    level = {k: float(j[k][1]) for k in ("T12_L1", "L1_L2", "L2_L3", "L3_L4", "L5_S1")}
+    spine_z = float(j["L2_L3"][2])
+    out: list[Structure] = []
+    for name, organ in table["fixed"].items():
+        centre = np.array([organ["x_mm"], level[organ["level"]] + organ["dy_mm"], spine_z + organ["dz_mm"]])
+        out.append(Structure(name, Ellipsoid(centre, np.array(organ["semi_axes_mm"]) * scale)))
+    hips_y = 0.5 * (j["hip_l"][1] + j["hip_r"][1])
+    for name, organ in table["largest"].items():
+        avoid = placed + tuple(s.shape for s in out)
+        top = level[organ["top"]] + organ.get("top_dy_mm", 0.0)
+        bottom = level[organ["bottom"]] + organ.get("bottom_dy_mm", 0.0) if "bottom" in organ else hips_y + organ["bottom_above_hips_mm"]
+        box = (tuple(organ["x_range_mm"]), (bottom, top), (spine_z + organ["z_min_mm"], spine_z + organ.get("z_max_mm", np.inf)))
+        shape = largest_ellipsoid(Space(surface, ABDOMINAL_WALL_MM, avoid, box=box), tilt=False, volume_cap_mm3=organ["volume_l"] * 1e6 * scale**3)
+        out.append(Structure(name, _required(shape, name)))
     return out
 
 
@@ -224,6 +316,12 @@ def _ends_hit(shape: Tube | Ellipsoid, points: np.ndarray) -> tuple[bool, bool]:
     return bool(np.any((points - a) @ (b - a) < 0)), bool(np.any((points - d) @ (d - c) > 0))
 
 
+def _along(points: np.ndarray, step_mm: float) -> np.ndarray:
+    """Points every ``step_mm`` along a polyline (k, 3)."""
+    out = [np.linspace(a, b, max(2, int(np.ceil(np.linalg.norm(b - a) / step_mm)) + 1)) for a, b in zip(points[:-1], points[1:])]
+    return np.vstack(out)
+
+
 def _size(shape: Tube | Ellipsoid) -> float:
     """A rough volume, to shrink the smaller of two crossing structures."""
     if isinstance(shape, Ellipsoid):
@@ -233,8 +331,9 @@ def _size(shape: Tube | Ellipsoid) -> float:
 
 
 def fit(structures: list[Structure], skin_v: np.ndarray, skin_f: np.ndarray, *, edge_mm: float, min_edge_mm: float | None = None,
-        rounds: int = 25) -> list[tuple[Structure, np.ndarray, np.ndarray]]:
-    """Shrink structures until each lies ``CLEARANCE_MM`` inside the skin and no two surfaces
+        clearance_mm: float = CLEARANCE_MM, rounds: int = 25) -> list[tuple[Structure, np.ndarray, np.ndarray]]:
+    """Shrink structures until each lies ``clearance_mm`` inside the skin (half its core's depth where
+    the body is thinner, at least ``CLEARANCE_MM``) and no two surfaces
     cross; returns (structure, vertices, triangles) for each kept one. Surfaces have edges of
     ``edge_mm``, down to ``min_edge_mm`` (default a third of it) on thin structures."""
     min_edge_mm = edge_mm / 3.0 if min_edge_mm is None else min_edge_mm
@@ -242,6 +341,11 @@ def fit(structures: list[Structure], skin_v: np.ndarray, skin_f: np.ndarray, *, 
 
     skin = pv.PolyData(skin_v, np.hstack([np.full((len(skin_f), 1), 3), skin_f]).ravel())
     current = list(structures)
+    # where the body is thin (a tube's axis or an ellipsoid's centre less than twice the
+    # clearance deep) a structure keeps half its core's depth, at least CLEARANCE_MM
+    cores = [s.shape.centre[None] if isinstance(s.shape, Ellipsoid) else _along(s.shape.points, 2.0) for s in structures]
+    core_depth = [-float(pv.PolyData(c).compute_implicit_distance(skin)["implicit_distance"].max()) for c in cores]
+    clearance = [min(clearance_mm, max(CLEARANCE_MM, 0.5 * d)) for d in core_depth]
     made: dict[Structure, tuple[np.ndarray, np.ndarray]] = {}
     for _ in range(rounds):
         for s in current:  # a structure's surface is made again only when it was shrunk
@@ -251,13 +355,13 @@ def fit(structures: list[Structure], skin_v: np.ndarray, skin_f: np.ndarray, *, 
         changed = False
         for k, (s, (v, f)) in enumerate(zip(current, surfaces)):
             d = pv.PolyData(v).compute_implicit_distance(skin)["implicit_distance"]
-            if d.max() > -CLEARANCE_MM:
+            if d.max() > -clearance[k]:
                 log.debug("round %d: %s is %.1f mm from the skin", _, s.name, -d.max())
-                if pv.PolyData(s.seed()[None]).compute_implicit_distance(skin)["implicit_distance"][0] > -CLEARANCE_MM:
+                if pv.PolyData(s.seed()[None]).compute_implicit_distance(skin)["implicit_distance"][0] > -clearance[k]:
                     raise AnatomyError(f"{s.name} is placed outside the skin (its centre {np.round(s.seed(), 1).tolist()} mm)")
                 # a bone end is a joint's geometry (femoral condyles, distal tibia): a tube that
                 # comes too close to the skin along its shaft only gets thinner
-                current[k] = s.shrunk(0.9, ends=_ends_hit(s.shape, v[d > -CLEARANCE_MM]))
+                current[k] = s.shrunk(0.9, ends=_ends_hit(s.shape, v[d > -clearance[k]]))
                 for c, child in enumerate(current):  # what lies inside shrinks with it
                     if child.parent == s.name:
                         current[c] = child.shrunk(0.9)
@@ -275,6 +379,7 @@ def fit(structures: list[Structure], skin_v: np.ndarray, skin_f: np.ndarray, *, 
             if a == b:
                 continue
             k = a if _size(current[a].shape) < _size(current[b].shape) else b
+            log.debug("round %d: %s crosses %s: %s shrinks", _, current[a].name, current[b].name, current[k].name)
             current[k] = current[k].shrunk(0.9)
     raise AnatomyError(f"the anatomy does not fit after {rounds} rounds of shrinking (last changed: "
                        f"{', '.join(sorted({s.name for s, o in zip(current, structures) if s is not o}))})")

@@ -17,7 +17,9 @@ body with the base mesh's vertex order) and its joint centres:
    the joint nodes (the report's hybrid: soft tissue morphed from skin and bone nodes);
 5. a quality repair (:func:`iavca.smoothing.improve_quality`, joint nodes fixed): first
    inverted elements are untangled (skin and bone-surface nodes may slide along their
-   surfaces there), then poor elements improved with skin and bones fixed.
+   surfaces there; what stays inverted goes to :func:`iavca.untangling.untangle_region`, the
+   standard anatomy's element shapes as targets), then poor elements improved with skin and
+   bones fixed.
 """
 
 from __future__ import annotations
@@ -32,11 +34,17 @@ from scipy.spatial import cKDTree
 from ..model import FEModel, connected_pieces
 from ..quality import assess, scaled_jacobians
 from ..rbf import ThinPlateSpline
-from ..smoothing import improve_quality, interface_normals, untangle_patches
+from ..smoothing import improve_quality, interface_normals, mean_edge_lengths, untangle_patches
+from ..untangling import untangle_region
 from .anatomy import mesher_regions
 from .store import StandardAnatomy
 
 log = logging.getLogger(__name__)
+
+#: The last untangling stage (:func:`iavca.untangling.untangle_region`): element rings freed
+#: around what is still inverted, and how far a node may move, in mean edge lengths.
+UNTANGLE_RINGS = 3
+UNTANGLE_BOUND_EDGES = 2.0
 
 #: A joint centre this close to a bone's nodes pins the bone's affine map (the knee centre
 #: pins femur and tibia, the hip centre the femur).
@@ -211,8 +219,11 @@ def individualize(std: StandardAnatomy, skin_mm: np.ndarray, skin_triangles: np.
     if inverted_before:
         untangled = improve_quality(model, fixed, threshold=1e-3, sweeps=repair_sweeps, normals=normals, n_random=8)
         model = model.with_nodes(untangled.nodes_mm)
-        if untangled.below_after:  # last resort where surfaces crease: every node but the joints may move freely
+        if untangled.below_after:  # where surfaces crease: every node but the joints may move freely
             model = model.with_nodes(untangle_patches(model, fixed))
+        if np.any(scaled_jacobians(model.nodes_mm, model.tets) < 1e-3):  # last resort: the simultaneous untangler, standard shapes as targets
+            bound = UNTANGLE_BOUND_EDGES * mean_edge_lengths(model)
+            model = model.with_nodes(untangle_region(model, src, fixed, bound, rings=UNTANGLE_RINGS).nodes_mm)
     fixed |= bone_node
     fixed[skin_nodes] = True
     normals[fixed] = 0.0

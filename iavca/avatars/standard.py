@@ -11,9 +11,11 @@ Steps, each a function below:
 2. the anatomy placed from those joints and fitted inside the skin (:mod:`.anatomy`);
 3. one TetGen run over the skin, every structure surface and the joint centres (inserted as
    mesh nodes: the report's joint-centre nodes), with a region seed per structure;
-4. the soft tissue split by depth into skin, subcutaneous fat and muscle (``tissues.toml``);
+4. the mediastinum labelled (a region, no surface); the soft tissue split by depth into skin,
+   subcutaneous fat and muscle (``tissues.toml``);
 5. sliver removal by quality-constrained node moves (:mod:`iavca.smoothing`): free nodes
-   anywhere, interface nodes along their interface, the MakeHuman skin vertices never.
+   anywhere, interface nodes along their interface, the MakeHuman skin vertices never (a clustered
+   skin's vertices slide along it too: they are embedded in the MakeHuman skin afterwards).
 
 The ``standard`` resolution keeps all 13,380 MakeHuman skin vertices as its first nodes; the
 ``small`` one uses a decimated, relaxed skin of a few thousand vertices.
@@ -56,6 +58,8 @@ class Resolution:
     radius_edge: float  # TetGen's radius-edge ratio bound (q)
     min_dihedral_deg: float  # TetGen's dihedral bound (q/)
     skin_vertices: int  # 0 = all MakeHuman skin vertices, else an evenly clustered skin
+    min_layer_mm: float  # bone shells (ribs, cranium) at least this thick
+    clearance_mm: float  # every structure at least this far inside the skin
     smoothing_sweeps: int
 
 
@@ -236,12 +240,14 @@ def build(res: Resolution, body: StandardBody | None = None, assets: MakeHumanAs
     skin_v, skin_f = body.surface.vertices_mm, body.surface.triangles
     if res.skin_vertices:
         skin_v, skin_f = coarse_skin(skin_v, skin_f, res.skin_vertices)
-    placed = anatomy.place(body.joints_mm, body.heads_mm, body.surface.vertices_mm, body.surface.triangles)
-    fitted = anatomy.fit(placed, skin_v, skin_f, edge_mm=res.edge_mm, min_edge_mm=res.min_edge_mm)
+    placed = anatomy.place(body.joints_mm, body.heads_mm, body.surface.vertices_mm, body.surface.triangles, min_layer_mm=res.min_layer_mm)
+    fitted = anatomy.fit([s for s in placed if not s.labels_only], skin_v, skin_f, edge_mm=res.edge_mm, min_edge_mm=res.min_edge_mm,
+                         clearance_mm=res.clearance_mm)
     inserted = _joints_inside(body.joints_mm, skin_v, skin_f)
     nodes, tets, labels = tetrahedralize(skin_v, skin_f, fitted, inserted, res)
     ids = anatomy.label_ids()
     names = {v: k for k, v in ids.items()}
+    labels = anatomy.label_regions(labels, nodes[tets].mean(axis=1), [s for s in placed if s.labels_only], SOFT_LABEL)
     model = FEModel.from_arrays(nodes, tets, labels, label_names=names, title=f"iavca standard anatomy ({res.name})")
     model = FEModel.from_arrays(nodes, tets, split_soft_tissue(model, float(anatomy.tissue_table()["fat_depth_mm"])), label_names=names,
                                 title=model.title)
@@ -250,7 +256,7 @@ def build(res: Resolution, body: StandardBody | None = None, assets: MakeHumanAs
     tree = cKDTree(nodes)
     joint_nodes = np.array([node_of[name] if name in node_of else int(tree.query(xyz)[1]) for name, xyz in body.joints_mm.items()])
     fixed = np.zeros(model.n_nodes, bool)
-    fixed[:n_skin] = True
+    fixed[:n_skin] = res.skin_vertices == 0  # a clustered skin's vertices may slide along it: they are embedded after
     fixed[n_skin:n_skin + len(inserted)] = True
     before = assess(model)
     smoothed = improve_quality(model, fixed, sweeps=res.smoothing_sweeps, normals=interface_normals(model, materials=anatomy.mesher_regions(model.labels)))
