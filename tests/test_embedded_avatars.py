@@ -25,7 +25,7 @@ def female_small():
     return make("female_small", resolution="small")
 
 
-@pytest.mark.parametrize("resolution, lo, hi, share", [("small", 5_000, 15_000, 0.08), ("standard", 150_000, 180_000, 0.02)])
+@pytest.mark.parametrize("resolution, lo, hi, share", [("small", 5_000, 15_000, 0.05), ("standard", 150_000, 180_000, 0.01)])  # shipped: 4.46 %, 0.87 %
 def test_standard_anatomy_sizes_labels_and_quality(resolution, lo, hi, share):
     std = load(resolution)
     model = std.model()
