@@ -52,3 +52,11 @@ def test_obstacles_boxes_and_a_volume_cap_are_kept(ball):
 
 def test_no_room_gives_none(ball):
     assert largest_ellipsoid(Space(ball, clearance_mm=150.0)) is None
+
+
+def test_lateral_clearance_narrows_the_ellipsoid_sideways_only(ball):
+    plain = largest_ellipsoid(Space(ball, clearance_mm=10.0), tilt=False)
+    narrow = largest_ellipsoid(Space(ball, clearance_mm=10.0, lateral_mm=20.0), tilt=False)
+    assert narrow.semi_axes[0] < plain.semi_axes[0] - 10.0  # x faces sideways
+    assert narrow.semi_axes[1:].min() > plain.semi_axes[1:].min() - 5.0  # y and z hardly change
+    assert np.abs(_surface(narrow)[:, 0]).max() <= 100.0 - 10.0 - 20.0 + 1.0

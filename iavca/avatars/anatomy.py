@@ -35,8 +35,11 @@ DISC_HALF_HEIGHT = 0.10
 #: The spinal cord's axis behind the vertebral bodies' back at T12/L1, C7/T1 and C4 (mm): the
 #: canal between (the back of the standard body is only ~21 mm behind the T12 body).
 CORD_BEHIND_BODIES_MM = (8.5, 10.0, 8.0)
-#: Chest wall (skin, fat, pectoral and serratus muscles) outside the ribs.
+#: Chest wall (skin, fat, pectoral and serratus muscles) outside the ribs, and how much more of
+#: it the flanks get (latissimus dorsi and serratus; room for the arm's soft tissue when the arm
+#: is lowered from the rest pose against the chest).
 RIB_CAGE_CLEARANCE_MM = 15.0
+LATERAL_CHEST_WALL_MM = 10.0
 #: Thickness of the rib layer around each lung (at least the resolution's ``min_layer_mm``).
 RIB_SHELL_MM = 9.0
 #: The hemithoraces keep this far from the mid-sagittal plane (the mediastinum between them).
@@ -263,12 +266,14 @@ def _required(shape: Ellipsoid | None, name: str) -> Ellipsoid:
 def _thorax(j: dict[str, np.ndarray], surface: SkinDepth, spine: tuple, girdle: tuple, shell_mm: float) -> list[Structure]:
     """Each hemithorax is the largest ellipsoid lateral of the mediastinum, between the
     diaphragm (below T12/L1) and the thoracic inlet (below C7/T1), clear of the spine and the
-    shoulder girdle and ``RIB_CAGE_CLEARANCE_MM`` under the skin: its outer ``shell_mm`` are
+    shoulder girdle and ``RIB_CAGE_CLEARANCE_MM`` under the skin (``LATERAL_CHEST_WALL_MM``
+    more at the flank): its outer ``shell_mm`` are
     the ribs, the lung fills the rest. The mediastinum, the largest ellipsoid between the two in
     front of the spine, is soft tissue (``Thoracic_cavity``, labels only) around the heart."""
     t12, c7 = j["T12_L1"], j["C7_T1"]
     y_box = (t12[1] - 20.0, c7[1] - 35.0)
-    space = Space(surface, RIB_CAGE_CLEARANCE_MM, (*spine, *girdle), box=((MEDIASTINUM_HALF_WIDTH_MM, np.inf), y_box, None))
+    space = Space(surface, RIB_CAGE_CLEARANCE_MM, (*spine, *girdle), box=((MEDIASTINUM_HALF_WIDTH_MM, np.inf), y_box, None),
+                  lateral_mm=LATERAL_CHEST_WALL_MM)
     left = _required(largest_ellipsoid(space), "Ribs")
     out: list[Structure] = []
     for sign, lung in ((1.0, "Lung_L"), (-1.0, "Lung_R")):

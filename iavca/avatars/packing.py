@@ -98,21 +98,23 @@ class Space:
     avoid: tuple = ()
     margin_mm: float = 3.0
     box: tuple = (None, None, None)
+    lateral_mm: float = 0.0  # more clearance where the ellipsoid faces sideways: this times its normal's x component squared
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "_obstacles", _Obstacles(tuple(self.avoid), self.margin_mm))
 
-    def room(self, points: np.ndarray) -> np.ndarray:
-        """(P,) mm of free room at each point: negative where the point breaks a rule."""
-        room = np.minimum(-self.skin(points) - self.clearance_mm, self._obstacles.room(points))
+    def room(self, points: np.ndarray, extra_mm: np.ndarray | float = 0.0) -> np.ndarray:
+        """(P,) mm of free room at each point (``extra_mm`` more clearance from the skin there):
+        negative where the point breaks a rule."""
+        room = np.minimum(-self.skin(points) - self.clearance_mm - extra_mm, self._obstacles.room(points))
         for axis, limits in enumerate(self.box):
             if limits is not None:
                 room = np.minimum(room, np.minimum(points[:, axis] - limits[0], limits[1] - points[:, axis]))
         return room
 
-    def violation(self, points: np.ndarray) -> float:
+    def violation(self, points: np.ndarray, extra_mm: np.ndarray | float = 0.0) -> float:
         """Sum of squared violations (mm^2) of the points."""
-        return float(np.sum(np.minimum(0.0, self.room(points)) ** 2))
+        return float(np.sum(np.minimum(0.0, self.room(points, extra_mm)) ** 2))
 
     def largest_sphere(self) -> tuple[np.ndarray, float]:
         """(centre, radius) of the point of most room on the grid of the skin depth."""
@@ -141,11 +143,17 @@ def largest_ellipsoid(space: Space, *, tilt: bool = True, volume_cap_mm3: float 
     def surface(e: Ellipsoid) -> np.ndarray:
         return e.centre + (unit * e.semi_axes) @ e.axes.T
 
+    def extra(e: Ellipsoid) -> np.ndarray | float:  # the space's lateral clearance at each surface point
+        if not space.lateral_mm:
+            return 0.0
+        normals = (unit / e.semi_axes) @ e.axes.T
+        return space.lateral_mm * (normals[:, 0] / np.linalg.norm(normals, axis=1)) ** 2
+
     def cost(p: np.ndarray) -> float:
         e = shape(p)
         volume = 4.0 / 3.0 * np.pi * float(np.prod(e.semi_axes))
         gain = np.log(min(volume, volume_cap_mm3) if volume_cap_mm3 else volume)
-        return -gain + PENALTY * space.violation(surface(e))
+        return -gain + PENALTY * space.violation(surface(e), extra(e))
 
     p = np.concatenate([centre, np.full(3, np.log(max(radius - 1.0, 1.0))), [0.0]])
     for _ in range(RESTARTS):  # Nelder-Mead's simplex collapses: start it again where it ended
@@ -154,7 +162,7 @@ def largest_ellipsoid(space: Space, *, tilt: bool = True, volume_cap_mm3: float 
                                                                     "initial_simplex": np.vstack([p, p + steps])})
         p = result.x
     best = shape(p)
-    while space.violation(surface(best)) > 0.0 and best.semi_axes.min() > 1.0:
+    while space.violation(surface(best), extra(best)) > 0.0 and best.semi_axes.min() > 1.0:
         best = Ellipsoid(best.centre, best.semi_axes * 0.995, best.axes)
     if volume_cap_mm3:
         volume = 4.0 / 3.0 * np.pi * float(np.prod(best.semi_axes))
