@@ -111,7 +111,9 @@ def test_mesher_region_labels_undo_the_depth_split_and_the_labelled_regions():
 def test_labels_only_regions_take_only_soft_elements():
     from iavca.avatars.primitives import Ellipsoid
 
-    mediastinum = anatomy.Structure("Thoracic_cavity", Ellipsoid(np.zeros(3), np.array([10.0, 5.0, 10.0])), labels_only=True)
+    mediastinum = anatomy.Structure("Thoracic_cavity", Ellipsoid(np.zeros(3), np.array([10.0, 5.0, 10.0])))
+    heart = anatomy.Structure("Heart", Ellipsoid(np.zeros(3), np.array([30.0, 30.0, 30.0])))  # a surfaced tissue: ignored
     centroids = np.array([[0.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 20.0, 0.0]])
     labels = np.array([3, 44, 3])  # muscle inside, heart inside, muscle outside
-    assert anatomy.label_regions(labels, centroids, [mediastinum], soft_label=3).tolist() == [54, 44, 3]
+    assert anatomy.label_regions(labels, centroids, [mediastinum, heart], soft_label=3).tolist() == [54, 44, 3]
+    assert anatomy.labels_only_tissues() == {"Thoracic_cavity": 54}

@@ -74,20 +74,29 @@ def label_ids() -> dict[str, int]:
 
 #: Skin, subcutaneous fat and muscle: one mesher region, split by depth after meshing.
 DEPTH_SPLIT_LABELS = (1, 2, 3)
+
+
+def labels_only_tissues() -> dict[str, int]:
+    """Name -> id of the tissues that are regions labelled after meshing, with no mesher
+    surface (``labels_only`` in ``tissues.toml``: the mediastinum)."""
+    return {v["name"]: int(k) for k, v in tissue_table()["labels"].items() if v.get("labels_only")}
+
+
 def mesher_regions(labels: np.ndarray) -> np.ndarray:
     """(M,) labels with the depth split and the labelled regions undone (back to muscle): the
     regions whose interfaces are real surfaces, for :func:`iavca.smoothing.interface_normals`."""
-    regions = [int(k) for k, v in tissue_table()["labels"].items() if v.get("labels_only")]
+    regions = tuple(labels_only_tissues().values())
     return np.where(np.isin(labels, (*DEPTH_SPLIT_LABELS, *regions)), DEPTH_SPLIT_LABELS[-1], labels)
 
 
-def label_regions(labels: np.ndarray, centroids_mm: np.ndarray, regions: list[Structure], soft_label: int) -> np.ndarray:
+def label_regions(labels: np.ndarray, centroids_mm: np.ndarray, structures: list[Structure], soft_label: int) -> np.ndarray:
     """(M,) labels with the ``soft_label`` elements whose centroid (M, 3) lies inside a
-    labels-only structure given its tissue."""
-    ids = label_ids()
+    structure of a labels-only tissue given that tissue; other structures are ignored."""
+    ids = labels_only_tissues()
     out = labels.copy()
-    for r in regions:
-        out[(out == soft_label) & r.shape.contains(centroids_mm)] = ids[r.name]
+    for r in structures:
+        if r.name in ids:
+            out[(out == soft_label) & r.shape.contains(centroids_mm)] = ids[r.name]
     return out
 
 
@@ -96,16 +105,15 @@ class Structure:
     """One closed piece of anatomy: tissue name, primitive, and the structure it lies inside.
 
     ``layer_mm``: the thinnest layer of tissue the surface bounds (a shell of bone around a
-    cavity), which sets its edge length like a thin structure's thickness does.
-    ``labels_only``: no mesher surface; after meshing, the soft-tissue elements whose centroid
-    lies inside take this tissue (a region with no real boundary, like the mediastinum).
+    cavity), which sets its edge length like a thin structure's thickness does. A structure of
+    a :func:`labels_only_tissues` tissue has no mesher surface: :func:`label_regions` labels the
+    soft elements inside it after meshing.
     """
 
     name: str
     shape: Tube | Ellipsoid
     parent: str | None = None
     layer_mm: float | None = None
-    labels_only: bool = False
 
     def shrunk(self, factor: float, *, ends: tuple[bool, bool] = (True, True)) -> Structure:
         """Smaller by ``factor``: an ellipsoid on every axis; a tube thinner and, if straight,
@@ -160,12 +168,6 @@ def _section(skin: np.ndarray, y: float, half_width_limit: float) -> tuple[float
     return float(np.abs(band[:, 0]).max()), float(0.5 * (band[:, 2].max() + band[:, 2].min())), float(0.5 * np.ptp(band[:, 2]))
 
 
-def _polydata(vertices: np.ndarray, triangles: np.ndarray):
-    import pyvista as pv
-
-    return pv.PolyData(vertices, np.hstack([np.full((len(triangles), 1), 3), triangles]).ravel())
-
-
 def _deepest(skin: np.ndarray, skin_f: np.ndarray, box: list[tuple[float, float]], step: float = 4.0) -> np.ndarray:
     """The point of a grid over ``box`` ((x0, x1), (y0, y1), (z0, z1)) deepest inside the skin."""
     import pyvista as pv
@@ -182,7 +184,7 @@ def place(joints: dict[str, np.ndarray], heads: dict[str, np.ndarray], skin: np.
     shells (ribs, cranium) are at least ``min_layer_mm`` thick (a coarse mesh needs them
     thicker than the anatomy)."""
     j = {k: np.asarray(v, float) for k, v in joints.items()}
-    up, front = np.array([0.0, 1.0, 0.0]), np.array([0.0, 0.0, 1.0])
+    up, front = _UP, _FRONT
     out: list[Structure] = []
     for side, s in (("L", "l"), ("R", "r")):
         lateral = np.array([1.0 if side == "L" else -1.0, 0.0, 0.0])
@@ -267,9 +269,9 @@ def _thorax(j: dict[str, np.ndarray], surface: SkinDepth, spine: tuple, girdle: 
     """Each hemithorax is the largest ellipsoid lateral of the mediastinum, between the
     diaphragm (below T12/L1) and the thoracic inlet (below C7/T1), clear of the spine and the
     shoulder girdle and ``RIB_CAGE_CLEARANCE_MM`` under the skin (``LATERAL_CHEST_WALL_MM``
-    more at the flank): its outer ``shell_mm`` are
-    the ribs, the lung fills the rest. The mediastinum, the largest ellipsoid between the two in
-    front of the spine, is soft tissue (``Thoracic_cavity``, labels only) around the heart."""
+    more at the flank): its outer ``shell_mm`` are the ribs, the lung fills the rest. The
+    mediastinum, the largest ellipsoid between the two in front of the spine, is soft tissue
+    (``Thoracic_cavity``, labels only) around the heart."""
     t12, c7 = j["T12_L1"], j["C7_T1"]
     y_box = (t12[1] - 20.0, c7[1] - 35.0)
     space = Space(surface, RIB_CAGE_CLEARANCE_MM, (*spine, *girdle), box=((MEDIASTINUM_HALF_WIDTH_MM, np.inf), y_box, None),
@@ -283,19 +285,19 @@ def _thorax(j: dict[str, np.ndarray], surface: SkinDepth, spine: tuple, girdle: 
     ribs = tuple(s.shape for s in out if s.name == "Ribs")
     space = Space(surface, RIB_CAGE_CLEARANCE_MM, (*spine, *girdle, *ribs), box=(None, y_box, None))
     mediastinum = _required(largest_ellipsoid(space, volume_cap_mm3=MEDIASTINUM_MAX_MM3), "Heart")
-    out.append(Structure("Thoracic_cavity", mediastinum, labels_only=True))
+    out.append(Structure("Thoracic_cavity", mediastinum))  # a labels-only tissue
     out.append(Structure("Heart", Ellipsoid(mediastinum.centre, mediastinum.semi_axes * HEART_FILL, mediastinum.axes)))
     out.append(Structure("Trachea", Tube(np.array([c7 + 38.0 * _FRONT + 25.0 * _UP, np.array([0.0, y_box[1] + 14.0, mediastinum.centre[2]])]), 7.0)))
     return out
 
 
 def _abdomen(j: dict[str, np.ndarray], surface: SkinDepth, placed: tuple, scale: float) -> list[Structure]:
-    """Kidneys, spleen and pancreas of reference size (``abdomen.toml``, scaled by the body's
-    size) at their levels; liver, stomach and intestines each the largest ellipsoid of at most
-    its reference volume in its quadrant, ``ABDOMINAL_WALL_MM`` under the skin, clear of what is
+    """The kidneys of reference size (``abdomen.toml``, scaled by the body's size) at their
+    level; then liver, spleen, stomach, pancreas and intestines, each the largest ellipsoid of at
+    most its reference volume in its box, ``ABDOMINAL_WALL_MM`` under the skin, clear of what is
     already placed."""
     table = package_toml("iavca.avatars", "abdomen.toml")
-    level = {k: float(j[k][1]) for k in ("T12_L1", "L1_L2", "L2_L3", "L3_L4", "L5_S1")}
+    level = {k: float(j[k][1]) for k in ("T12_L1", "L1_L2", "L2_L3", "L3_L4")}
     spine_z = float(j["L2_L3"][2])
     out: list[Structure] = []
     for name, organ in table["fixed"].items():

@@ -221,9 +221,10 @@ def individualize(std: StandardAnatomy, skin_mm: np.ndarray, skin_triangles: np.
         model = model.with_nodes(untangled.nodes_mm)
         if untangled.below_after:  # where surfaces crease: every node but the joints may move freely
             model = model.with_nodes(untangle_patches(model, fixed))
-        if np.any(scaled_jacobians(model.nodes_mm, model.tets) < 1e-3):  # last resort: the simultaneous untangler, standard shapes as targets
+        sj = scaled_jacobians(model.nodes_mm, model.tets)
+        if np.any(sj < 1e-3):  # last resort: the simultaneous untangler, standard shapes as targets
             bound = UNTANGLE_BOUND_EDGES * mean_edge_lengths(model)
-            model = model.with_nodes(untangle_region(model, src, fixed, bound, rings=UNTANGLE_RINGS).nodes_mm)
+            model = model.with_nodes(untangle_region(model, src, fixed, bound, rings=UNTANGLE_RINGS, sj=sj).nodes_mm)
     fixed |= bone_node
     fixed[skin_nodes] = True
     normals[fixed] = 0.0

@@ -116,14 +116,15 @@ class Space:
         """Sum of squared violations (mm^2) of the points."""
         return float(np.sum(np.minimum(0.0, self.room(points, extra_mm)) ** 2))
 
-    def largest_sphere(self) -> tuple[np.ndarray, float]:
-        """(centre, radius) of the point of most room on the grid of the skin depth."""
+    def largest_sphere(self) -> tuple[np.ndarray, float] | None:
+        """(centre, radius) of the point of most room on the grid of the skin depth, or None
+        when no grid point has room."""
         axes = [a if limits is None else a[(a >= limits[0]) & (a <= limits[1])] for a, limits in zip(self.skin.axes, self.box)]
         grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
         room = self.room(grid)
-        best = int(np.argmax(room))
-        if room[best] <= 0.0:
-            raise ValueError("no room")
+        best = int(np.argmax(room)) if len(room) else -1
+        if best < 0 or room[best] <= 0.0:
+            return None
         return grid[best], float(room[best])
 
 
@@ -132,10 +133,10 @@ def largest_ellipsoid(space: Space, *, tilt: bool = True, volume_cap_mm3: float 
     room at all. Ends with the semi-axes shrunk until no surface point breaks a rule, so the
     result always fits."""
     unit = _fibonacci_sphere(N_POINTS)
-    try:
-        centre, radius = space.largest_sphere()
-    except ValueError:
+    sphere = space.largest_sphere()
+    if sphere is None:
         return None
+    centre, radius = sphere
 
     def shape(p: np.ndarray) -> Ellipsoid:  # p: centre (3) mm, log semi-axes (3), tilt (rad)
         return tilted(p[:3], np.exp(np.clip(p[3:6], 0.0, 6.0)), p[6] if tilt else 0.0)

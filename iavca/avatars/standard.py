@@ -241,13 +241,14 @@ def build(res: Resolution, body: StandardBody | None = None, assets: MakeHumanAs
     if res.skin_vertices:
         skin_v, skin_f = coarse_skin(skin_v, skin_f, res.skin_vertices)
     placed = anatomy.place(body.joints_mm, body.heads_mm, body.surface.vertices_mm, body.surface.triangles, min_layer_mm=res.min_layer_mm)
-    fitted = anatomy.fit([s for s in placed if not s.labels_only], skin_v, skin_f, edge_mm=res.edge_mm, min_edge_mm=res.min_edge_mm,
+    regions = anatomy.labels_only_tissues()
+    fitted = anatomy.fit([s for s in placed if s.name not in regions], skin_v, skin_f, edge_mm=res.edge_mm, min_edge_mm=res.min_edge_mm,
                          clearance_mm=res.clearance_mm)
     inserted = _joints_inside(body.joints_mm, skin_v, skin_f)
     nodes, tets, labels = tetrahedralize(skin_v, skin_f, fitted, inserted, res)
     ids = anatomy.label_ids()
     names = {v: k for k, v in ids.items()}
-    labels = anatomy.label_regions(labels, nodes[tets].mean(axis=1), [s for s in placed if s.labels_only], SOFT_LABEL)
+    labels = anatomy.label_regions(labels, nodes[tets].mean(axis=1), placed, SOFT_LABEL)
     model = FEModel.from_arrays(nodes, tets, labels, label_names=names, title=f"iavca standard anatomy ({res.name})")
     model = FEModel.from_arrays(nodes, tets, split_soft_tissue(model, float(anatomy.tissue_table()["fat_depth_mm"])), label_names=names,
                                 title=model.title)
