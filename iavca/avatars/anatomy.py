@@ -21,7 +21,7 @@ from ..errors import IavcaError
 from .bodies import enclosed_volume_mm3
 from .packing import SkinDepth, Space, largest_ellipsoid
 from .primitives import Ellipsoid, Tube
-from .surface import self_intersections
+from .surface import polydata, self_intersections
 
 log = logging.getLogger(__name__)
 
@@ -174,7 +174,7 @@ def _deepest(skin: np.ndarray, skin_f: np.ndarray, box: list[tuple[float, float]
 
     axes = [np.arange(lo, hi + 1e-9, step) if hi > lo else np.array([lo]) for lo, hi in box]
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-    surface = pv.PolyData(skin, np.hstack([np.full((len(skin_f), 1), 3), skin_f]).ravel())
+    surface = polydata(skin, skin_f)
     depth = pv.PolyData(grid).compute_implicit_distance(surface)["implicit_distance"]
     return grid[int(np.argmin(depth))]
 
@@ -346,7 +346,7 @@ def fit(structures: list[Structure], skin_v: np.ndarray, skin_f: np.ndarray, *, 
     min_edge_mm = edge_mm / 3.0 if min_edge_mm is None else min_edge_mm
     import pyvista as pv
 
-    skin = pv.PolyData(skin_v, np.hstack([np.full((len(skin_f), 1), 3), skin_f]).ravel())
+    skin = polydata(skin_v, skin_f)
     current = list(structures)
     # where the body is thin (a tube's axis or an ellipsoid's centre less than twice the
     # clearance deep) a structure keeps half its core's depth, at least CLEARANCE_MM

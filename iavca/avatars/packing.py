@@ -19,6 +19,7 @@ from scipy.interpolate import RegularGridInterpolator
 from scipy.optimize import minimize
 
 from .primitives import Ellipsoid, Tube
+from .surface import polydata
 
 #: Surface points checked per trial ellipsoid (a Fibonacci sphere).
 N_POINTS = 400
@@ -47,8 +48,9 @@ def tilted(centre: np.ndarray, semi_axes: np.ndarray, tilt_rad: float) -> Ellips
 
 class SkinDepth:
     """Signed distance to the skin (mm, negative inside), sampled on a ``GRID_MM`` grid over
-    the part of the body between ``y_range_mm`` and trilinearly interpolated; points off the
-    grid count as outside."""
+    the part of the body between ``y_range_mm`` and within ``half_width_mm`` of the
+    mid-sagittal plane (the arms left out), trilinearly interpolated; points off the grid count
+    as outside."""
 
     def __init__(self, vertices: np.ndarray, triangles: np.ndarray, y_range_mm: tuple[float, float], half_width_mm: float):
         import pyvista as pv
@@ -57,7 +59,7 @@ class SkinDepth:
         lo, hi = inside.min(axis=0) - GRID_MM, inside.max(axis=0) + GRID_MM
         self.axes = [np.arange(a, b + GRID_MM, GRID_MM) for a, b in zip(lo, hi)]
         grid = np.stack(np.meshgrid(*self.axes, indexing="ij"), axis=-1).reshape(-1, 3)
-        surface = pv.PolyData(vertices, np.hstack([np.full((len(triangles), 1), 3), triangles]).ravel())
+        surface = polydata(vertices, triangles)
         values = pv.PolyData(grid).compute_implicit_distance(surface)["implicit_distance"]
         self._interpolate = RegularGridInterpolator(self.axes, np.asarray(values).reshape([len(a) for a in self.axes]), bounds_error=False, fill_value=1e3)
 

@@ -151,14 +151,15 @@ class Ellipsoid:
         """Evenly triangulated surface with edges of about ``edge_mm``: a fine icosphere
         stretched onto the ellipsoid, clustered into equal-area cells (ACVD, ``pyacvd``) and
         projected back, so that flat ellipsoids (discs, scapulae) get no stretched triangles."""
+        from .surface import polydata
+
+        v, f = _icosphere(5)
         try:
             import pyacvd
-            import pyvista as pv
+
+            mesh = polydata(v * self.semi_axes, f)  # imports pyvista
         except ImportError as exc:  # pragma: no cover - both come with the dev and mesher extras
             raise OptionalDependencyError("pyacvd", "even ellipsoid surfaces", "mesher") from exc
-        v, f = _icosphere(5)
-        x = v * self.semi_axes
-        mesh = pv.PolyData(x, np.hstack([np.full((len(f), 1), 3), f]).ravel())
         clusters = pyacvd.Clustering(mesh)
         clusters.cluster(max(12, int(mesh.area / (0.433 * edge_mm**2)) // 2 + 2))
         even = clusters.create_mesh()

@@ -40,7 +40,7 @@ from . import anatomy
 from .bodies import BodySpec, BodySurface, joint_centres
 from .makehuman import DM_TO_MM, MacroParameters, MakeHumanAssets
 from .store import data_path, joint_node_sets, save
-from .surface import repair
+from .surface import polydata, repair
 
 log = logging.getLogger(__name__)
 
@@ -94,19 +94,13 @@ def standard_body(assets: MakeHumanAssets | None = None) -> StandardBody:
     return StandardBody(surface, joint_centres(surface, assets), assets.bone_heads_mm(all_mm / DM_TO_MM))
 
 
-def _pv_surface(v: np.ndarray, f: np.ndarray):
-    import pyvista as pv
-
-    return pv.PolyData(v, np.hstack([np.full((len(f), 1), 3), f]).ravel())
-
-
 def coarse_skin(vertices: np.ndarray, triangles: np.ndarray, n: int, *, relax_iterations: int = 20) -> tuple[np.ndarray, np.ndarray]:
     """A skin of about ``n`` vertices on the given one: quadric decimation (VTK, topology kept),
     then tangential relaxation towards each vertex's neighbour centroid with projection back
     onto the original skin (more even triangles), then :func:`.surface.repair`."""
     from scipy.sparse import coo_matrix
 
-    original = _pv_surface(vertices, triangles)
+    original = polydata(vertices, triangles)
     decimated = original.decimate(1.0 - n / len(vertices), volume_preservation=True)
     v = np.asarray(decimated.points, float).copy()
     f = np.asarray(decimated.faces).reshape(-1, 4)[:, 1:].astype(np.int64)
@@ -115,7 +109,7 @@ def coarse_skin(vertices: np.ndarray, triangles: np.ndarray, n: int, *, relax_it
     adjacency.data[:] = 1.0
     degree = np.asarray(adjacency.sum(axis=1)).ravel()
     for _ in range(relax_iterations):
-        normals = _pv_surface(v, f).compute_normals(point_normals=True, cell_normals=False, auto_orient_normals=False)["Normals"]
+        normals = polydata(v, f).compute_normals(point_normals=True, cell_normals=False, auto_orient_normals=False)["Normals"]
         step = (adjacency @ v) / degree[:, None] - v
         step -= np.einsum("ij,ij->i", step, normals)[:, None] * normals
         v = original.find_closest_cell(v + 0.5 * step, return_closest_point=True)[1]
@@ -126,7 +120,7 @@ def coarse_skin(vertices: np.ndarray, triangles: np.ndarray, n: int, *, relax_it
 
 def _skin_embedding(points: np.ndarray, vertices: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(triangle index (P,), barycentric weights (P, 3)) of each point's closest point on the skin."""
-    cells, closest = _pv_surface(vertices, triangles).find_closest_cell(points, return_closest_point=True)
+    cells, closest = polydata(vertices, triangles).find_closest_cell(points, return_closest_point=True)
     a, b, c = (vertices[triangles[cells, k]] for k in range(3))
     v0, v1, v2 = b - a, c - a, closest - a
     d00, d01, d11 = (np.einsum("ij,ij->i", x, y) for x, y in ((v0, v0), (v0, v1), (v1, v1)))
@@ -145,7 +139,7 @@ def _inside_point(skin_v: np.ndarray, skin_f: np.ndarray, structures: list[anato
 
     rng = np.random.default_rng(0)
     trial = near + rng.normal(scale=25.0, size=(4000, 3))
-    depth = pv.PolyData(trial).compute_implicit_distance(_pv_surface(skin_v, skin_f))["implicit_distance"]
+    depth = pv.PolyData(trial).compute_implicit_distance(polydata(skin_v, skin_f))["implicit_distance"]
     ok = depth < -4.0
     for s in structures:
         ok &= ~s.shape.contains(trial)
@@ -206,7 +200,7 @@ def _joints_inside(joints_mm: dict[str, np.ndarray], skin_v: np.ndarray, skin_f:
     import pyvista as pv
 
     names = list(joints_mm)
-    depth = pv.PolyData(np.array([joints_mm[n] for n in names])).compute_implicit_distance(_pv_surface(skin_v, skin_f))["implicit_distance"]
+    depth = pv.PolyData(np.array([joints_mm[n] for n in names])).compute_implicit_distance(polydata(skin_v, skin_f))["implicit_distance"]
     for name, d in zip(names, depth):
         if d > -depth_mm:
             log.warning("joint centre %s is %.1f mm %s the skin: its joint-centre node is the nearest node", name, abs(d), "outside" if d > 0 else "inside")

@@ -23,6 +23,14 @@ class SurfaceError(IavcaError):
     """A surface that cannot be repaired."""
 
 
+def polydata(vertices: np.ndarray, triangles: np.ndarray):
+    """The triangle surface (V, 3) mm / (T, 3) as a ``pyvista.PolyData`` (for VTK's distance,
+    closest-point and normal filters)."""
+    import pyvista as pv
+
+    return pv.PolyData(vertices, np.hstack([np.full((len(triangles), 1), 3), triangles]).ravel())
+
+
 def _edge_crosses(p0: np.ndarray, p1: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray, eps: float = 1e-12) -> np.ndarray:
     """Row-wise: does segment p0-p1 cross the interior of triangle abc (Moller-Trumbore)?"""
     d = p1 - p0
