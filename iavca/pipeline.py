@@ -46,8 +46,11 @@ MAX_REPAIR_MOVE_EDGES = 1.0
 MAX_SKIN_MOVE_EDGES = 1.0
 #: Free nodes within this many element rings of the inverted elements are moved.
 REPAIR_RINGS = 1
-#: Elements below this scaled Jacobian are repaired.
+#: Elements below this scaled Jacobian are repaired ...
 UNTANGLED_SJ = 1e-3
+#: ... or below this share of their rest scaled Jacobian, if that is lower: a sliver of the
+#: avatar itself is not worked on in every frame for staying a sliver.
+REST_SJ_SHARE = 0.5
 #: The first pass (skin fixed) is kept short: what it leaves mostly needs the skin freed.
 FIRST_PASS = {"stages": 2, "iterations": 100}
 #: The passes that free the skin nodes of elements still inverted: (element rings, how far an
@@ -93,6 +96,7 @@ class Repositioner:
     deformer_name: str
     assessor: PoseAssessor
     edges_mm: np.ndarray  # (N,) mean edge length around each node at rest: the repair's scale
+    repair_below: np.ndarray  # (M,) scaled Jacobian below which an element is repaired (repair_thresholds)
 
     def pose(self, values_si: dict, name: str = "", *, repair: bool = True, warm_start: FrameResult | None = None) -> FrameResult:
         """Reposition to model coordinate values (SI units, as :meth:`Skeleton.resolve`).
@@ -105,17 +109,21 @@ class Repositioner:
         posed = self.skeleton.forward_kinematics(values_si)
         transforms = self.mapper.map(posed).transforms
         deformed = self.deformer.deform(transforms)
-        sj = self.assessor.scaled_jacobians(deformed, transforms)
+        deviation = self.assessor.deviations(deformed, transforms)
+        sj = self.assessor.scaled_jacobians(deformed, transforms, deviation=deviation)
         inverted = int(np.sum(sj <= 0.0))
         nodes, skin_moved, moves = deformed, 0.0, FrameResult.repair_moves
         if inverted and repair:
             first, first_sj = self._warm_start(deformed, sj, warm_start)
-            nodes, sj = repair_frame(self.model.with_nodes(deformed), self.parts, self.model.nodes_mm, self.edges_mm, sj=first_sj, start_mm=first)
+            nodes, sj = repair_frame(self.model.with_nodes(deformed), self.parts, self.model.nodes_mm, self.edges_mm, sj=first_sj, start_mm=first,
+                                     below=self.repair_below)
             skin = self.model.boundary_nodes
             skin_moved = float(np.linalg.norm(nodes[skin] - deformed[skin], axis=1).max())
             moved = np.flatnonzero(np.any(nodes != deformed, axis=1))
             moves = (moved, nodes[moved] - deformed[moved])
-        quality = self.assessor.assess(nodes, transforms, sj=sj)
+            deviation = deviation.copy()
+            deviation[moved] = self.assessor.deviations(nodes, transforms, moved)
+        quality = self.assessor.assess(nodes, transforms, sj=sj, deviation=deviation)
         if quality.n_inverted:
             log.warning("%s: %d inverted elements remain after repair", name or "frame", quality.n_inverted)
         return FrameResult(name, nodes, quality, inverted, time.perf_counter() - start, skin_moved, moves)
@@ -140,7 +148,7 @@ class Repositioner:
         around = np.unique(self.model.node_elements.of_many(moved))
         candidate_sj = sj.copy()
         candidate_sj[around] = scaled_jacobians(candidate, self.model.tets[around])
-        if np.count_nonzero(candidate_sj < UNTANGLED_SJ) < np.count_nonzero(sj < UNTANGLED_SJ):
+        if np.count_nonzero(candidate_sj < self.repair_below) < np.count_nonzero(sj < self.repair_below):
             return candidate, candidate_sj
         return deformed, sj
 
@@ -170,8 +178,15 @@ def motion_frames(skeleton, path, *, map_name: str | None = None, start_s: float
     return list(motion.times_s), resolve_motion(skeleton, motion, strict=strict)
 
 
+def repair_thresholds(rest_sj: np.ndarray) -> np.ndarray:
+    """(M,) the scaled Jacobian below which each element of a frame is repaired:
+    ``UNTANGLED_SJ``, or ``REST_SJ_SHARE`` of its rest scaled Jacobian ``rest_sj`` (M,) if that
+    is lower (always above 0: an inverted element is always repaired)."""
+    return np.minimum(UNTANGLED_SJ, REST_SJ_SHARE * np.asarray(rest_sj, dtype=float))
+
+
 def repair_frame(posed: FEModel, parts: Parts, rest_mm: np.ndarray, edges_mm: np.ndarray, *, sj: np.ndarray | None = None,
-                 start_mm: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                 start_mm: np.ndarray | None = None, below: np.ndarray | float = UNTANGLED_SJ) -> tuple[np.ndarray, np.ndarray]:
     """((N, 3) positions, (M,) their scaled Jacobians) of a deformed frame untangled
     (:func:`iavca.untangling.untangle_region`, the rest shapes as targets). First the
     soft-tissue nodes around the inverted elements move with bone and skin nodes fixed; where
@@ -185,16 +200,18 @@ def repair_frame(posed: FEModel, parts: Parts, rest_mm: np.ndarray, edges_mm: np
     :param sj: (M,) the scaled Jacobians of the positions the repair starts from, if known.
     :param start_mm: (N, 3) where the repair starts (e.g. the previous frame's repair offsets
         added; within the bounds of ``posed``), else at ``posed``'s nodes.
+    :param below: the scaled Jacobian below which an element is repaired, for all or (M,) per
+        element (:func:`repair_thresholds`).
     """
     bone = parts.segmentation.node_is_bone
     skin = np.zeros(posed.n_nodes, bool)
     skin[posed.boundary_nodes] = True
     fixed = bone | skin
     start = posed if start_mm is None else posed.with_nodes(start_mm)
-    result = untangle_region(start, rest_mm, fixed, MAX_REPAIR_MOVE_EDGES * edges_mm, rings=REPAIR_RINGS, threshold=UNTANGLED_SJ, sj=sj,
+    result = untangle_region(start, rest_mm, fixed, MAX_REPAIR_MOVE_EDGES * edges_mm, rings=REPAIR_RINGS, threshold=below, sj=sj,
                              origin_mm=posed.nodes_mm, **FIRST_PASS)
     for rings, interior_edges in SKIN_PASSES:
-        left = np.flatnonzero(result.scaled_jacobians < UNTANGLED_SJ)
+        left = np.flatnonzero(result.scaled_jacobians < below)
         if not left.size:
             break
         around = np.unique(posed.tets[left])
@@ -203,7 +220,7 @@ def repair_frame(posed: FEModel, parts: Parts, rest_mm: np.ndarray, edges_mm: np
         fixed[freed] = False
         log.info("repair: %d elements still inverted; freeing %d more skin nodes around them", left.size, freed.size)
         limit = np.where(skin, MAX_SKIN_MOVE_EDGES, interior_edges) * edges_mm
-        result = untangle_region(posed.with_nodes(result.nodes_mm), rest_mm, fixed, limit, rings=rings, threshold=UNTANGLED_SJ,
+        result = untangle_region(posed.with_nodes(result.nodes_mm), rest_mm, fixed, limit, rings=rings, threshold=below,
                                  sj=result.scaled_jacobians, origin_mm=posed.nodes_mm)
     return result.nodes_mm, result.scaled_jacobians
 
@@ -238,5 +255,6 @@ def prepare(model: FEModel, workdir: str | Path, *, deformer: str = DEFAULT_DEFO
     start = time.perf_counter()
     fitted = create_deformer(deformer).fit(model, parts.segmentation, None)
     log.info("deformer %s fitted in %.1f s", deformer, time.perf_counter() - start)
-    return Repositioner(model, parts, joints, skeleton, Path(osim), dict(resolved.values), mapper, fitted, deformer, PoseAssessor(model, parts.segmentation),
-                        mean_edge_lengths(model))
+    assessor = PoseAssessor(model, parts.segmentation)
+    return Repositioner(model, parts, joints, skeleton, Path(osim), dict(resolved.values), mapper, fitted, deformer, assessor, mean_edge_lengths(model),
+                        repair_thresholds(assessor.rest_shapes.scaled_jacobians))

@@ -35,22 +35,54 @@ class TetLocator:
     face or edge between tets of the solid (e.g. on an internal face) is inside when the point
     nudged by a tiny offset both ways lands strictly inside; a point on the solid's surface
     is not inside.
+
+    Search structure: a uniform grid over the solid's bounding box listing, per cell, the tets
+    whose bounding box overlaps it (a point is tested against its cell's tets only; a point
+    in an empty cell is in no tet), and each tet's inverse edge matrix (barycentric
+    coordinates by one product).
     """
 
     #: Barycentric tolerance within which a point counts as touching a tet (and is nudged).
     TOUCH = 1e-4  # the nudge (1e-6 mm) moves a barycentric coordinate by less in any tet over 0.01 mm
+    #: Grid cells are about the median tet's largest extent, at least MIN_CELL_MM, at most MAX_CELLS of them.
+    MIN_CELL_MM = 1.0
+    MAX_CELLS = 4_000_000
+    #: Bounding boxes are grown by this (mm) so that points on a face, or nudged off it, are in.
+    PAD_MM = 1e-3
 
     def __init__(self, nodes: np.ndarray, tets: np.ndarray, *, eps: float = 1e-9):
-        self.corners = np.asarray(nodes, dtype=np.float64)[tets]  # (M, 4, 3)
+        corners = np.asarray(nodes, dtype=np.float64)[np.asarray(tets)]  # (M, 4, 3)
         self.eps = eps
-        self.empty = not len(tets)
+        self.empty = not len(corners)
         if self.empty:
             return
-        centroid = self.corners.mean(axis=1)
-        self.radius = float(np.sqrt(((self.corners - centroid[:, None]) ** 2).sum(axis=2)).max()) + 1e-3
-        self.tree = cKDTree(centroid)
-        self.low = self.corners.min(axis=(0, 1)) - 1e-3
-        self.high = self.corners.max(axis=(0, 1)) + 1e-3
+        self.origin = corners[:, 0].copy()  # (M, 3)
+        edges = np.stack([corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0], corners[:, 3] - corners[:, 0]], axis=2)
+        self.valid = np.abs(np.linalg.det(edges)) > 0
+        self.inverse = np.zeros_like(edges)
+        self.inverse[self.valid] = np.linalg.inv(edges[self.valid])
+        low, high = corners.min(axis=1) - self.PAD_MM, corners.max(axis=1) + self.PAD_MM  # (M, 3) each
+        self.low, self.high = low.min(axis=0), high.max(axis=0)
+        size = self.high - self.low
+        self.cell_mm = max(self.MIN_CELL_MM, float(np.median((high - low).max(axis=1))), float(np.prod(size) / self.MAX_CELLS) ** (1 / 3))
+        self.shape = np.floor(size / self.cell_mm).astype(np.int64) + 1
+        first, last = self._cells(low), self._cells(high)
+        span = last - first + 1  # (M, 3) cells per axis
+        count = span.prod(axis=1)
+        owner = np.repeat(np.arange(len(span)), count)
+        local = np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
+        sx, sy = span[owner, 0], span[owner, 1]
+        cell = self._flat(first[owner] + np.stack([local % sx, (local // sx) % sy, local // (sx * sy)], axis=1))
+        order = np.argsort(cell, kind="stable")
+        self.cell_tets = owner[order]  # tets listed cell by cell
+        self.cell_start = np.searchsorted(cell[order], np.arange(int(self.shape.prod()) + 1))
+
+    def _cells(self, points: np.ndarray) -> np.ndarray:
+        """(K, 3) grid cell of each point (K, 3), clipped to the grid."""
+        return np.clip(np.floor((points - self.low) / self.cell_mm).astype(np.int64), 0, self.shape - 1)
+
+    def _flat(self, cells: np.ndarray) -> np.ndarray:
+        return (cells[:, 2] * self.shape[1] + cells[:, 1]) * self.shape[0] + cells[:, 0]
 
     def contains(self, points: np.ndarray) -> np.ndarray:
         """(K,) bool for ``points`` (K, 3)."""
@@ -68,26 +100,20 @@ class TetLocator:
 
     def _classify(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """((K,) strictly inside a tet, (K,) within ``TOUCH`` of one in barycentric terms)."""
-        p, eps = self.corners, self.eps
         inside, touching = np.zeros(len(points), bool), np.zeros(len(points), bool)
         if not len(points):
             return inside, touching
-        near, _ = self.tree.query(points, distance_upper_bound=self.radius)
-        candidates = np.flatnonzero(np.isfinite(near))
-        if not candidates.size:
-            return inside, touching
-        lists = self.tree.query_ball_point(points[candidates], r=self.radius, workers=1)
-        counts = np.fromiter((len(x) for x in lists), np.int64, len(lists))
-        pi = np.repeat(candidates, counts)
-        tj = np.fromiter((j for x in lists for j in x), np.int64, int(counts.sum()))
-        edges = np.stack([p[tj, 1] - p[tj, 0], p[tj, 2] - p[tj, 0], p[tj, 3] - p[tj, 0]], axis=2)
-        ok = np.abs(np.linalg.det(edges)) > 0
-        lam = np.zeros((len(tj), 3))
-        lam[ok] = np.linalg.solve(edges[ok], (points[pi[ok]] - p[tj[ok], 0])[:, :, None])[:, :, 0]
-        hit = ok & (lam > eps).all(axis=1) & (lam.sum(axis=1) < 1 - eps)
-        close = ok & (lam > -self.TOUCH).all(axis=1) & (lam.sum(axis=1) < 1 + self.TOUCH)
-        inside[np.unique(pi[hit])] = True
-        touching[np.unique(pi[close])] = True
+        cell = self._flat(self._cells(points))
+        start, stop = self.cell_start[cell], self.cell_start[cell + 1]
+        counts = stop - start
+        pi = np.repeat(np.arange(len(points)), counts)
+        tj = self.cell_tets[np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts) + np.repeat(start, counts)]
+        lam = np.einsum("pij,pj->pi", self.inverse[tj], points[pi] - self.origin[tj])
+        ok, total = self.valid[tj], lam.sum(axis=1)
+        hit = ok & (lam > self.eps).all(axis=1) & (total < 1 - self.eps)
+        close = ok & (lam > -self.TOUCH).all(axis=1) & (total < 1 + self.TOUCH)
+        inside[pi[hit]] = True
+        touching[pi[close]] = True
         return inside, touching
 
 
@@ -119,9 +145,10 @@ class BoneInsideTest:
         self.locators = {int(s): TetLocator(rest.nodes_mm, bone_tets[one & (owner[:, 0] == s)]) for s in np.unique(owner[one, 0])}
         # a sphere around each segment's bone at rest: only soft nodes in it are tested
         self.spheres = {}
-        for s, locator in self.locators.items():
-            centre = locator.corners.reshape(-1, 3).mean(axis=0)
-            self.spheres[s] = (centre, float(np.linalg.norm(locator.corners.reshape(-1, 3) - centre, axis=1).max()) + 1e-3)
+        for s in self.locators:
+            corners = rest.nodes_mm[bone_tets[one & (owner[:, 0] == s)]].reshape(-1, 3)
+            centre = corners.mean(axis=0)
+            self.spheres[s] = (centre, float(np.linalg.norm(corners - centre, axis=1).max()) + 1e-3)
         # soft nodes of each segment inside its own bone at rest: they stay so while they move with it
         rest_soft = rest.nodes_mm[self.soft]
         self.members = {s: np.flatnonzero(self.soft_segment == s) for s in self.locators}
@@ -198,31 +225,39 @@ class PoseAssessor:
         self.soft_tets = ~segmentation.node_is_bone[rest.tets].all(axis=1)
         self.rest_label_volumes = label_volumes(rest)
 
-    def deviations(self, deformed_mm: np.ndarray, transforms: SegmentTransforms) -> np.ndarray:
-        """(N,) distance (mm) of each node from where its own segment's rigid transform puts it."""
+    def deviations(self, deformed_mm: np.ndarray, transforms: SegmentTransforms, nodes: np.ndarray | None = None) -> np.ndarray:
+        """(N,) distance (mm, the largest coordinate difference) of each node from where its own
+        segment's rigid transform puts it; of the ``nodes`` (K,) indices only, if given."""
         seg = self.segmentation
-        expected = transforms.reorder(seg.segments).apply(seg.node_segment, self.rest.nodes_mm)
-        return np.abs(deformed_mm - expected).max(axis=1)
+        which = slice(None) if nodes is None else nodes
+        expected = transforms.reorder(seg.segments).apply(seg.node_segment[which], self.rest.nodes_mm[which])
+        return np.abs(deformed_mm[which] - expected).max(axis=1)
 
     def _changed(self, rigid: np.ndarray) -> np.ndarray:
         """Indices of the elements that do not keep their rest shape (not all nodes rigid with
         one segment)."""
         return np.flatnonzero((self.element_segment < 0) | ~rigid[self.rest.tets].all(axis=1))
 
-    def scaled_jacobians(self, deformed_mm: np.ndarray, transforms: SegmentTransforms) -> np.ndarray:
-        """(M,) scaled Jacobian of every element of the deformed pose."""
-        changed = self._changed(self.deviations(deformed_mm, transforms) <= RIGID_TOL_MM)
+    def scaled_jacobians(self, deformed_mm: np.ndarray, transforms: SegmentTransforms, *, deviation: np.ndarray | None = None) -> np.ndarray:
+        """(M,) scaled Jacobian of every element of the deformed pose.
+
+        :param deviation: (N,) the pose's :meth:`deviations`, if known.
+        """
+        deviation = self.deviations(deformed_mm, transforms) if deviation is None else deviation
+        changed = self._changed(deviation <= RIGID_TOL_MM)
         sj = self.rest_shapes.scaled_jacobians.copy()
         sj[changed] = scaled_jacobians(deformed_mm, self.rest.tets[changed])
         return sj
 
-    def assess(self, deformed_mm: np.ndarray, transforms: SegmentTransforms, *, sj: np.ndarray | None = None) -> PoseQuality:
+    def assess(self, deformed_mm: np.ndarray, transforms: SegmentTransforms, *, sj: np.ndarray | None = None,
+               deviation: np.ndarray | None = None) -> PoseQuality:
         """Compare the deformed node positions (N, 3) with the rest pose.
 
         :param sj: (M,) the pose's scaled Jacobians if already known (e.g. from the repair).
+        :param deviation: (N,) the pose's :meth:`deviations`, if known.
         """
         bone = self.segmentation.node_is_bone
-        deviation = self.deviations(deformed_mm, transforms)
+        deviation = self.deviations(deformed_mm, transforms) if deviation is None else deviation
         rigid = deviation <= RIGID_TOL_MM
         changed = self._changed(rigid)
         tets = self.rest.tets[changed]

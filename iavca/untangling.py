@@ -144,7 +144,7 @@ def _cofactors(s: list[list[np.ndarray]]) -> tuple[list[list[np.ndarray]], np.nd
 
 
 def untangle_region(model: FEModel, rest_mm: np.ndarray, fixed: np.ndarray, max_move_mm: np.ndarray, *, rings: int = 1,
-                    threshold: float = 1e-3, stages: int = STAGES, iterations: int = ITERATIONS, sj: np.ndarray | None = None,
+                    threshold: float | np.ndarray = 1e-3, stages: int = STAGES, iterations: int = ITERATIONS, sj: np.ndarray | None = None,
                     origin_mm: np.ndarray | None = None) -> UntangleResult:
     """Untangle the elements of ``model`` (its nodes: the deformed positions) whose scaled
     Jacobian is below ``threshold``, moving the free nodes around them.
@@ -154,17 +154,20 @@ def untangle_region(model: FEModel, rest_mm: np.ndarray, fixed: np.ndarray, max_
     :param max_move_mm: (N,) each free node stays within this distance of where it starts (of
         ``origin_mm`` (N, 3) if given: where an earlier pass started; the nodes must be inside).
     :param rings: element rings around the inverted elements whose free nodes move.
+    :param threshold: the scaled Jacobian below which an element is untangled, one for all or
+        (M,) one per element (e.g. lower for elements that were that poor at rest already).
     :param stages: solves with a shrinking ``delta``, each of at most ``iterations`` L-BFGS-B
         iterations; a solve stops early once no element of the region is below ``threshold``.
     :param sj: (M,) the scaled Jacobians of ``model`` if already known.
     """
     nodes = model.nodes_mm
     sj = scaled_jacobians(nodes, model.tets) if sj is None else sj
+    threshold = np.broadcast_to(np.asarray(threshold, dtype=float), sj.shape)
     seeds = np.flatnonzero(sj < threshold)
     free, elements = region(model, seeds, fixed, rings) if seeds.size else (np.zeros(0, int), np.zeros(0, int))
     if not free.size:
         return UntangleResult(nodes.copy(), sj.copy(), 0, 0, int(seeds.size), int(seeds.size))
-    tets = model.tets[elements]
+    tets, limit = model.tets[elements], threshold[elements]
     energy = _Energy(nodes, tets, free, _shape_gradients(rest_mm, tets))
     start = nodes[free].ravel()
     scale = np.repeat(np.maximum(max_move_mm[free], 1e-9), 3)  # unknowns in units of each node's bound: all alike for L-BFGS
@@ -177,7 +180,7 @@ def untangle_region(model: FEModel, rest_mm: np.ndarray, fixed: np.ndarray, max_
         return value, grad * scale
 
     def below(y: np.ndarray) -> int:
-        return int(np.sum(scaled_jacobians(energy.positions(start + scale * y), energy.local_tets.T) < threshold))
+        return int(np.sum(scaled_jacobians(energy.positions(start + scale * y), energy.local_tets.T) < limit))
 
     done = [0]  # iterations so far
 
@@ -186,7 +189,7 @@ def untangle_region(model: FEModel, rest_mm: np.ndarray, fixed: np.ndarray, max_
         if done[0] % CHECK_EVERY == 0 and not below(y):
             raise StopIteration
 
-    before = int(np.sum(sj[elements] < threshold))
+    before = int(np.sum(sj[elements] < limit))
     y = np.zeros_like(start)
     best, best_bad = y, before
     sigma_min = float(energy.sigma(start).min())
@@ -195,7 +198,7 @@ def untangle_region(model: FEModel, rest_mm: np.ndarray, fixed: np.ndarray, max_
         found = minimize(scaled, y, jac=True, method="L-BFGS-B", bounds=bounds, callback=stop_when_untangled, options={"maxiter": iterations})
         y = found.x
         bad = below(y)
-        log.debug("untangling stage %d: delta %.2e, %d iterations, %d elements below %.0e", stage, energy.delta, found.nit, bad, threshold)
+        log.debug("untangling stage %d: delta %.2e, %d iterations, %d elements below the threshold", stage, energy.delta, found.nit, bad)
         if bad <= best_bad:
             best, best_bad = y, bad
         if not bad:
@@ -206,5 +209,5 @@ def untangle_region(model: FEModel, rest_mm: np.ndarray, fixed: np.ndarray, max_
     out[free] = best.reshape(-1, 3)
     sj_after = sj.copy()
     sj_after[elements] = scaled_jacobians(out, tets)
-    log.info("untangling: %d free nodes, %d elements; below %.0e: %d -> %d", free.size, elements.size, threshold, before, best_bad)
+    log.info("untangling: %d free nodes, %d elements; below the threshold: %d -> %d", free.size, elements.size, before, best_bad)
     return UntangleResult(out, sj_after, int(free.size), int(elements.size), before, best_bad)
