@@ -92,7 +92,7 @@ def _tip(joints: dict[str, np.ndarray], limb: dict) -> np.ndarray:
 
 
 def segment(model: FEModel, joints_mm: dict[str, np.ndarray], *, rules_table: dict | None = None, tissue_kinds: dict[str, str] | None = None,
-            like: Parts | None = None, weights: bool = True) -> Parts:
+            like: Parts | ElementParts | None = None, weights: bool = True) -> Parts:
     """Parts and segmentation of ``model`` with joint centres ``joints_mm`` (avatar names, mm).
 
     :param like: the parts of a model with the same elements (the standard anatomy, for an
@@ -329,6 +329,46 @@ def standard_parts(std, *, weights: bool = True) -> Parts:
     return segment(std.model(), dict(zip(std.joint_names, std.joints_mm)), weights=weights)
 
 
+@dataclass(frozen=True)
+class ElementParts:
+    """What correspondence carries from one model's parts to another with the same elements
+    (``segment(..., like=)``): (M,) part and transition band of each element, the part names."""
+
+    element_part: np.ndarray
+    element_region: np.ndarray
+    names: tuple[str, ...]
+
+
+def standard_element_parts(std) -> ElementParts:
+    """The element parts of a standard anatomy, read from the cache when this anatomy (its
+    content hash) was segmented by these rules and this iavca version before, else from
+    :func:`standard_parts` and cached (written atomically; an unreadable file is redone)."""
+    import hashlib
+    import importlib.metadata
+    import json
+
+    from .avatars.anatomy import tissue_table
+    from .io.atomic import atomic_outputs
+    from .weights import weights_cache_dir
+
+    text = json.dumps({"anatomy": std.version, "rules": rules(), "tissues": tissue_table(), "iavca": importlib.metadata.version("iavca")},
+                      sort_keys=True, default=str)
+    path = weights_cache_dir().parent / "parts" / f"parts_{std.resolution}_{hashlib.sha256(text.encode()).hexdigest()[:16]}.npz"
+    if path.is_file():
+        try:
+            with np.load(path) as saved:
+                carried = ElementParts(saved["element_part"], saved["element_region"], tuple(str(n) for n in saved["names"]))
+            if carried.element_part.shape == (len(std.tets),) and carried.element_region.shape == carried.element_part.shape:
+                log.info("standard anatomy's parts from the cache: %s", path)
+                return carried
+        except (OSError, ValueError, KeyError) as exc:
+            log.warning("cached parts %s unreadable (%s); segmenting again", path, exc)
+    parts = standard_parts(std, weights=False)
+    with atomic_outputs(path, overwrite=True) as out:
+        np.savez(out.path, element_part=parts.element_part, element_region=parts.element_region, names=np.array(parts.names))
+    return ElementParts(parts.element_part, parts.element_region, parts.names)
+
+
 def parts_for(model: FEModel, joints_mm: dict[str, np.ndarray]) -> Parts:
     """Parts of ``model``: carried from the standard anatomy by correspondence when ``model``
     has its elements (an embedded avatar), else by the geometric rules."""
@@ -339,5 +379,5 @@ def parts_for(model: FEModel, joints_mm: dict[str, np.ndarray]) -> Parts:
         if data_path(name).is_file():
             std = load(name)
             if std.tets.shape == model.tets.shape and np.array_equal(std.tets, model.tets):
-                return segment(model, joints_mm, like=standard_parts(std, weights=False))  # only its element parts are carried
+                return segment(model, joints_mm, like=standard_element_parts(std))
     return segment(model, joints_mm)

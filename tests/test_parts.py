@@ -125,7 +125,7 @@ def test_foreign_mesh_renumbered_without_correspondence(small, parts, tmp_path):
     assert set(renamed.label_names.values()) == set(model.label_names.values())
 
 
-def test_embedded_avatars_carry_the_standard_parts(small, parts):
+def test_embedded_avatars_carry_the_standard_parts(small, parts, avatar_cache):
     from iavca.avatars.make import make
     from iavca.parts import parts_for
     from iavca.segment_cli import avatar_joints
@@ -133,5 +133,9 @@ def test_embedded_avatars_carry_the_standard_parts(small, parts):
     avatar = make("female_small", resolution="small")
     carried = parts_for(avatar, avatar_joints(avatar)[0])
     assert np.array_equal(carried.element_part, parts.element_part)
+    assert len(list((avatar_cache / "parts").glob("parts_small_*.npz"))) == 1  # the standard's parts, cached
+    again = parts_for(avatar, avatar_joints(avatar)[0])  # from the cache
+    assert np.array_equal(again.element_part, carried.element_part) and np.array_equal(again.element_region, carried.element_region)
+    assert again.names == carried.names
     knee = {r.name: r for r in carried.segmentation.regions}["Knee_L"]
     assert not np.allclose(knee.origin_mm, {r.name: r for r in parts.segmentation.regions}["Knee_L"].origin_mm)
