@@ -75,6 +75,10 @@ class OverwriteError(IavcaError):
     """A write would replace an existing file (or the file the model was read from)."""
 
 
+class WorkerError(IavcaError):
+    """A worker process failed (its error and traceback are in the message) or died."""
+
+
 class PluginError(IavcaError):
     """A plugin is broken or two plugins register the same name."""
 

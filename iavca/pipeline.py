@@ -128,11 +128,22 @@ class Repositioner:
             log.warning("%s: %d inverted elements remain after repair", name or "frame", quality.n_inverted)
         return FrameResult(name, nodes, quality, inverted, time.perf_counter() - start, skin_moved, moves)
 
-    def poses(self, frames_si, names) -> Iterator[FrameResult]:
-        """:meth:`pose` of each frame of a motion in turn (``frames_si``: coordinate values per
-        frame, ``names`` one per frame), each repair started from the previous frame's."""
+    def poses(self, frames_si, names, *, workers: int = 1) -> Iterator[FrameResult]:
+        """:meth:`pose` of each frame of a motion, in order (``frames_si``: coordinate values
+        per frame, ``names`` one per frame), each repair started from the previous frame's.
+
+        :param workers: forked processes sharing the frames (:func:`iavca.interleave.interleaved`):
+            worker ``w`` of ``W`` takes frames ``w, w + W, ...``, each repair then starting
+            from the frame ``W`` before (results depend on ``W`` within the repair's bounds).
+        """
+        from .interleave import interleaved
+
+        return interleaved(self._chain, list(zip(frames_si, names)), workers)
+
+    def _chain(self, frames: list[tuple[dict, str]]) -> Iterator[FrameResult]:
+        """:meth:`pose` of each (values, name) in turn, each warm-started from the last."""
         previous = None
-        for values, name in zip(frames_si, names):
+        for values, name in frames:
             previous = self.pose(values, name, warm_start=previous)
             yield previous
 

@@ -66,6 +66,7 @@ def cmd_repose(args: argparse.Namespace) -> int:
 
     from .io import write_model
     from .io.atomic import write_text_atomic
+    from .interleave import usable_cpus
     from .io.xdmf_series import write_series
     from .pipeline import prepare
     from .segment_cli import load_avatar
@@ -75,20 +76,25 @@ def cmd_repose(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
+    workers = usable_cpus() if args.workers is None else args.workers
+    if workers < 1:
+        raise InputError("bad worker count", field="--workers", expected="1 or more", actual=str(workers))
     model = load_avatar(args.avatar, args.resolution)
     rep = prepare(model, out, deformer=args.deformer, osim=args.osim)
     records, rows, failed = [], [], []
     for name, times, resolved, is_motion in _frames(rep.skeleton, args):
         _applied_mot(out / f"{name}.mot", rep.skeleton, times, resolved)
         results = []  # frame results without their node positions (a motion streams those to its XDMF)
-        with Progress(disable=args.quiet or len(resolved) == 1, transient=True) as bar:
+        # refreshed by hand: no display thread runs while the frames' worker processes fork
+        with Progress(disable=args.quiet or len(resolved) == 1, transient=True, auto_refresh=False) as bar:
             task = bar.add_task(f"{name}", total=len(resolved))
             labels = [name] if not is_motion else [f"{name}[{k}]" for k in range(len(resolved))]
 
             def positions():
-                for fr in rep.poses((r.values for r in resolved), labels):
+                for fr in rep.poses((r.values for r in resolved), labels, workers=workers if is_motion else 1):
                     results.append(fr if not is_motion else fr.without_positions())
                     bar.advance(task)
+                    bar.refresh()
                     yield fr.nodes_mm
 
             if is_motion:
@@ -136,6 +142,8 @@ def add_parser(sub) -> None:
     p.add_argument("--deformer", default=DEFAULT_DEFORMER, help=f"a registered deformer (iavca plugins); default {DEFAULT_DEFORMER}")
     p.add_argument("--resolution", default="standard", help="for preset:NAME")
     p.add_argument("--osim", type=Path, help="use this skeleton instead of scaling the template")
+    p.add_argument("--workers", type=int, help="processes sharing a motion's frames (default: the usable CPUs); worker w of W takes frames "
+                                               "w, w+W, ..., each repair starting from the frame W before")
     p.add_argument("--k", action="store_true", help="also write each pose as an LS-DYNA split deck")
     p.add_argument("--no-png", action="store_true", help="no picture of each pose")
     p.add_argument("--strict", action="store_true", help="exit non-zero when a frame keeps inverted elements")

@@ -86,6 +86,21 @@ def test_quality_gate_untangles_walking_and_moves_skin_only_a_little(tmp_path):
     again = rep.pose(values, "walking", warm_start=result)
     assert again.inverted_before_repair == result.inverted_before_repair and again.quality.n_inverted == 0
     np.testing.assert_array_equal(again.nodes_mm, result.nodes_mm)
+    # a motion on two worker processes: frames in order, worker w taking frames w, w + 2, ...
+    # each warm-started from its own previous frame
+    names = ["a", "b", "c"]
+    two = list(rep.poses([values] * 3, names, workers=2))
+    assert [f.name for f in two] == names
+    np.testing.assert_array_equal(two[0].nodes_mm, result.nodes_mm)  # both workers start cold
+    np.testing.assert_array_equal(two[1].nodes_mm, result.nodes_mm)
+    np.testing.assert_array_equal(two[2].nodes_mm, again.nodes_mm)  # worker 0's second frame, warm from its first
+
+
+def test_repose_refuses_a_bad_worker_count(tmp_path, capsys):
+    assert main(["repose", "preset:female_small", "--resolution", "small", "--motion", str(named_poses()["walking"]), "--workers", "0",
+                 "-o", str(tmp_path / "out")]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("iavca: error: bad worker count") and "--workers" in err and err.count("\n") == 1
 
 
 def test_motion_frames_resample_at_a_rate():
