@@ -109,21 +109,20 @@ class Repositioner:
         posed = self.skeleton.forward_kinematics(values_si)
         transforms = self.mapper.map(posed).transforms
         deformed = self.deformer.deform(transforms)
-        deviation = self.assessor.deviations(deformed, transforms)
-        sj = self.assessor.scaled_jacobians(deformed, transforms, deviation=deviation)
+        shapes = self.assessor.shapes(deformed, transforms)
+        sj = shapes.scaled_jacobians
         inverted = int(np.sum(sj <= 0.0))
         nodes, skin_moved, moves = deformed, 0.0, FrameResult.repair_moves
         if inverted and repair:
             first, first_sj = self._warm_start(deformed, sj, warm_start)
-            nodes, sj = repair_frame(self.model.with_nodes(deformed), self.parts, self.model.nodes_mm, self.edges_mm, sj=first_sj, start_mm=first,
+            nodes, _ = repair_frame(self.model.with_nodes(deformed), self.parts, self.model.nodes_mm, self.edges_mm, sj=first_sj, start_mm=first,
                                      below=self.repair_below)
             skin = self.model.boundary_nodes
             skin_moved = float(np.linalg.norm(nodes[skin] - deformed[skin], axis=1).max())
             moved = np.flatnonzero(np.any(nodes != deformed, axis=1))
             moves = (moved, nodes[moved] - deformed[moved])
-            deviation = deviation.copy()
-            deviation[moved] = self.assessor.deviations(nodes, transforms, moved)
-        quality = self.assessor.assess(nodes, transforms, sj=sj, deviation=deviation)
+            shapes = self.assessor.moved(shapes, nodes, transforms, moved)
+        quality = self.assessor.assess(nodes, transforms, shapes=shapes)
         if quality.n_inverted:
             log.warning("%s: %d inverted elements remain after repair", name or "frame", quality.n_inverted)
         return FrameResult(name, nodes, quality, inverted, time.perf_counter() - start, skin_moved, moves)

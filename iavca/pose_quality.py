@@ -18,7 +18,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .model import FEModel
-from .quality import degenerate_elements, element_shapes, inverted_elements, label_volumes, min_max_dihedral, scaled_jacobians, signed_volumes
+from .quality import degenerate_elements, element_shapes, inverted_elements, label_volumes, min_max_dihedral, volumes_and_scaled_jacobians
 from .segmentation import Segmentation
 from .transforms import SegmentTransforms
 
@@ -166,7 +166,7 @@ class BoneInsideTest:
         points = deformed_mm[self.soft]
         inside = np.zeros(len(points), bool)
         with_own = np.zeros(len(points), bool) if rigid is None else rigid[self.soft]
-        tree = cKDTree(points)
+        tree = cKDTree(points, balanced_tree=False, compact_nodes=False)  # built each pose: the faster build wins
         for s, locator in self.locators.items():
             rotation, translation = ordered.rotations[s], ordered.translations_mm[s]
             centre, radius = self.spheres[s]
@@ -204,6 +204,19 @@ class PoseQuality:
         return json.dumps(self.to_dict(), indent=indent)
 
 
+@dataclass(frozen=True)
+class PoseShapes:
+    """The element shapes of one pose of a rest model (N nodes, M elements), read-only: each
+    node's distance (N,) mm from where its own segment's rigid transform puts it, the elements
+    that do not keep their rest shape (K,) indices, and every element's volume (M,) mm^3 and
+    scaled Jacobian (M,)."""
+
+    deviation: np.ndarray
+    changed: np.ndarray
+    volumes_mm3: np.ndarray
+    scaled_jacobians: np.ndarray
+
+
 #: A node within this distance (mm) of where its own segment's rigid transform puts it moves
 #: with the segment: an element of such nodes of one segment keeps its rest shape.
 RIGID_TOL_MM = 1e-9
@@ -233,39 +246,43 @@ class PoseAssessor:
         expected = transforms.reorder(seg.segments).apply(seg.node_segment[which], self.rest.nodes_mm[which])
         return np.abs(deformed_mm[which] - expected).max(axis=1)
 
-    def _changed(self, rigid: np.ndarray) -> np.ndarray:
-        """Indices of the elements that do not keep their rest shape (not all nodes rigid with
-        one segment)."""
-        return np.flatnonzero((self.element_segment < 0) | ~rigid[self.rest.tets].all(axis=1))
+    def shapes(self, deformed_mm: np.ndarray, transforms: SegmentTransforms) -> PoseShapes:
+        """The :class:`PoseShapes` of a deformed pose (N, 3): only the elements whose nodes do
+        not all move rigidly with one segment are measured; the others keep their rest shape."""
+        deviation = self.deviations(deformed_mm, transforms)
+        changed = np.flatnonzero((self.element_segment < 0) | ~(deviation <= RIGID_TOL_MM)[self.rest.tets].all(axis=1))
+        return self._measured(deformed_mm, deviation, changed, self.rest_shapes.volumes_mm3.copy(), self.rest_shapes.scaled_jacobians.copy(), changed)
 
-    def scaled_jacobians(self, deformed_mm: np.ndarray, transforms: SegmentTransforms, *, deviation: np.ndarray | None = None) -> np.ndarray:
-        """(M,) scaled Jacobian of every element of the deformed pose.
+    def moved(self, shapes: PoseShapes, nodes_mm: np.ndarray, transforms: SegmentTransforms, moved: np.ndarray) -> PoseShapes:
+        """``shapes`` of a pose whose ``moved`` nodes (K,) indices were then moved to
+        ``nodes_mm`` (N, 3) (e.g. by the repair): their deviations and their elements' shapes
+        measured again."""
+        deviation = shapes.deviation.copy()
+        deviation[moved] = self.deviations(nodes_mm, transforms, moved)
+        around = np.unique(self.rest.node_elements.of_many(moved))
+        changed = np.zeros(len(self.rest.tets), bool)
+        changed[shapes.changed] = changed[around] = True
+        return self._measured(nodes_mm, deviation, np.flatnonzero(changed), shapes.volumes_mm3.copy(), shapes.scaled_jacobians.copy(), around)
 
-        :param deviation: (N,) the pose's :meth:`deviations`, if known.
-        """
-        deviation = self.deviations(deformed_mm, transforms) if deviation is None else deviation
-        changed = self._changed(deviation <= RIGID_TOL_MM)
-        sj = self.rest_shapes.scaled_jacobians.copy()
-        sj[changed] = scaled_jacobians(deformed_mm, self.rest.tets[changed])
-        return sj
+    def _measured(self, nodes_mm, deviation, changed, volumes, sj, measure) -> PoseShapes:
+        volumes[measure], sj[measure] = volumes_and_scaled_jacobians(nodes_mm, self.rest.tets[measure])
+        for a in (deviation, changed, volumes, sj):
+            a.flags.writeable = False
+        return PoseShapes(deviation, changed, volumes, sj)
 
-    def assess(self, deformed_mm: np.ndarray, transforms: SegmentTransforms, *, sj: np.ndarray | None = None,
-               deviation: np.ndarray | None = None) -> PoseQuality:
+    def scaled_jacobians(self, deformed_mm: np.ndarray, transforms: SegmentTransforms) -> np.ndarray:
+        """(M,) scaled Jacobian of every element of the deformed pose."""
+        return self.shapes(deformed_mm, transforms).scaled_jacobians
+
+    def assess(self, deformed_mm: np.ndarray, transforms: SegmentTransforms, *, shapes: PoseShapes | None = None) -> PoseQuality:
         """Compare the deformed node positions (N, 3) with the rest pose.
 
-        :param sj: (M,) the pose's scaled Jacobians if already known (e.g. from the repair).
-        :param deviation: (N,) the pose's :meth:`deviations`, if known.
+        :param shapes: their :meth:`shapes` (or :meth:`moved`), if known.
         """
         bone = self.segmentation.node_is_bone
-        deviation = self.deviations(deformed_mm, transforms) if deviation is None else deviation
+        shapes = self.shapes(deformed_mm, transforms) if shapes is None else shapes
+        deviation, changed, vol, sj = shapes.deviation, shapes.changed, shapes.volumes_mm3, shapes.scaled_jacobians
         rigid = deviation <= RIGID_TOL_MM
-        changed = self._changed(rigid)
-        tets = self.rest.tets[changed]
-        vol = self.rest_shapes.volumes_mm3.copy()
-        vol[changed] = signed_volumes(deformed_mm, tets)
-        if sj is None:
-            sj = self.rest_shapes.scaled_jacobians.copy()
-            sj[changed] = scaled_jacobians(deformed_mm, tets)
         v0, v1 = self.rest_shapes.volumes_mm3[self.soft_tets].sum(), vol[self.soft_tets].sum()
         b, a = self.rest_label_volumes, label_volumes(self.rest, vol)
         sj_min, sj_p1 = np.percentile(sj, [0, 1]) if sj.size else (np.nan, np.nan)

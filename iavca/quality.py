@@ -70,7 +70,12 @@ def scaled_jacobians(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
     return _sj_from_corners(corners(nodes, tets))
 
 
-def _sj_from_corners(p: np.ndarray) -> np.ndarray:
+def volumes_and_scaled_jacobians(nodes: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """((M,) :func:`signed_volumes`, (M,) :func:`scaled_jacobians`) from one pass over the corners."""
+    return _sj_from_corners(corners(nodes, tets), with_volumes=True)
+
+
+def _sj_from_corners(p: np.ndarray, *, with_volumes: bool = False):
     e0 = p[1] - p[0]
     e1 = p[2] - p[1]
     e2 = p[0] - p[2]
@@ -84,7 +89,7 @@ def _sj_from_corners(p: np.ndarray) -> np.ndarray:
     out = np.zeros_like(jac)
     ok = length > np.finfo(np.float64).tiny
     out[ok] = np.sqrt(2.0) * jac[ok] / length[ok]
-    return out
+    return (jac / 6.0, out) if with_volumes else out  # jac = det(p1 - p0, p2 - p0, p3 - p0) = 6 V
 
 
 def aspect_ratios(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:

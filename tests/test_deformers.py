@@ -252,6 +252,16 @@ def test_pose_assessor_reuses_rest_shapes_only_where_nodes_move_rigidly(bar):
     assert q.min_dihedral_deg == pytest.approx(np.degrees(full.min_dihedral.min()), abs=1e-9)
     soft = ~seg.node_is_bone[bar.model.tets].all(axis=1)
     assert q.soft_volume_change == pytest.approx(full.volumes_mm3[soft].sum() / bar.model.volumes_mm3[soft].sum() - 1, abs=1e-12)
+    # shapes updated after some nodes move (as the repair moves them) equal shapes measured anew
+    shapes = assessor.shapes(deformed, tr)
+    np.testing.assert_allclose(shapes.volumes_mm3, full.volumes_mm3, atol=1e-9)
+    some = np.flatnonzero(rigid & ~seg.node_is_bone)[:40]
+    nudged = deformed.copy()
+    nudged[some] += 0.3
+    updated, fresh = assessor.moved(shapes, nudged, tr, some), assessor.shapes(nudged, tr)
+    assert np.array_equal(updated.changed, fresh.changed) and updated.changed.size > shapes.changed.size
+    for a, b in ((updated.deviation, fresh.deviation), (updated.volumes_mm3, fresh.volumes_mm3), (updated.scaled_jacobians, fresh.scaled_jacobians)):
+        np.testing.assert_array_equal(a, b)
     # a deformer that moves every node (rbf) gets every element measured
     moved = create_deformer("rbf").fit(bar.model, seg, bar.rig).deform(tr)
     assert assessor.assess(moved, tr).n_inverted == int(element_shapes(moved, bar.model.tets).inverted.sum())
