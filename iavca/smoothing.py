@@ -162,7 +162,7 @@ def _trials(nodes, tets, sj, candidates, pair_node, pair_tet, starts, centroid, 
 
 
 def improve_quality(model: FEModel, fixed: np.ndarray, *, threshold: float = 0.2, sweeps: int = 10, relax: tuple[float, ...] = (1.0, 0.5, 0.25),
-                    normals: np.ndarray | None = None, n_random: int = 16, seed: int = 0) -> SmoothingResult:
+                    normals: np.ndarray | None = None, n_random: int = 16, seed: int = 0, max_move_mm: np.ndarray | None = None) -> SmoothingResult:
     """Smooth the free nodes of elements with a scaled Jacobian below ``threshold``.
 
     :param fixed: (N,) bool, nodes that must not move.
@@ -170,12 +170,15 @@ def improve_quality(model: FEModel, fixed: np.ndarray, *, threshold: float = 0.2
     :param normals: (N, 3) from :func:`interface_normals`: nodes with a nonzero normal move only
         in the plane normal to it (they slide along their interface), NaN rows are fixed.
     :param n_random: random trial moves per node and sweep (``seed`` makes them repeatable).
+    :param max_move_mm: (N,) no node ends farther than this from where it started (``inf``: no
+        bound).
     """
     rng = np.random.default_rng(seed)
     if normals is not None:
         fixed = fixed | np.isnan(normals).any(axis=1)
         normals = np.nan_to_num(normals)
     nodes = model.nodes_mm.copy()
+    origin = model.nodes_mm
     tets = model.tets
     adj = model.node_elements
     sj = scaled_jacobians(nodes, tets)
@@ -204,6 +207,8 @@ def improve_quality(model: FEModel, fixed: np.ndarray, *, threshold: float = 0.2
                 nrm = normals[candidates]
                 trial = nodes[candidates] + step - np.einsum("ij,ij->i", step, nrm)[:, None] * nrm
             q = np.minimum.reduceat(_star_min(nodes, tets, pair_node, pair_tet, np.repeat(trial, counts, axis=0)), starts)
+            if max_move_mm is not None:
+                q[np.linalg.norm(trial - origin[candidates], axis=1) > max_move_mm[candidates]] = -np.inf
             better = q > best_q + 1e-9
             best[better] = trial[better]
             best_q[better] = q[better]

@@ -25,7 +25,7 @@ def female_small():
     return make("female_small", resolution="small")
 
 
-@pytest.mark.parametrize("resolution, lo, hi, share", [("small", 5_000, 15_000, 0.05), ("standard", 150_000, 180_000, 0.01)])  # shipped: 4.46 %, 0.87 %
+@pytest.mark.parametrize("resolution, lo, hi, share", [("small", 5_000, 15_000, 0.04), ("standard", 150_000, 180_000, 0.005)])  # shipped: 3.15 %, 0.39 %
 def test_standard_anatomy_sizes_labels_and_quality(resolution, lo, hi, share):
     std = load(resolution)
     model = std.model()
@@ -37,6 +37,9 @@ def test_standard_anatomy_sizes_labels_and_quality(resolution, lo, hi, share):
     q = assess(model)
     assert q.n_inverted == 0
     assert q.share_sj_below_threshold <= share
+    from iavca.avatars.caps import drop_caps
+
+    assert np.count_nonzero(~drop_caps(std.nodes_mm, std.tets)) <= 20  # the build removed the flat tets on the skin
     assert std.meta["rebuild"] == f"iavca avatar build-standard --resolution {resolution}"
 
 
@@ -69,6 +72,15 @@ def test_individual_keeps_correspondence_quality_and_joints(female_small, small_
     sets = {ns.title[len(JOINT_SET_PREFIX):]: ns.nodes[0] for ns in female_small.node_sets}
     for name in ("hip_l", "knee_r", "shoulder_l", "L5_S1"):
         assert np.allclose(female_small.nodes_mm[sets[name]], target[name], atol=1e-9)
+    # skin nodes where their embedding puts them on the target skin, but for a slide of at most a quarter edge
+    from iavca.avatars.individual import SKIN_SLIDE_EDGES
+    from iavca.smoothing import mean_edge_lengths
+
+    corners = assets.skin_triangles[small_std.skin_triangle]
+    on_target = np.einsum("sk,skd->sd", small_std.skin_bary, surface.vertices_mm[corners])
+    slide = np.linalg.norm(female_small.nodes_mm[small_std.skin_nodes] - on_target, axis=1)
+    assert 0.0 < slide.max() <= 1.2 * SKIN_SLIDE_EDGES * mean_edge_lengths(female_small)[small_std.skin_nodes].max()
+    assert np.median(slide) < 1.0  # mm
     stature = np.ptp(female_small.nodes_mm[:, 1])
     assert stature == pytest.approx(1520.0, abs=25.0)  # a coarse skin on a 1.52 m body
     volume_l = signed_volumes(female_small.nodes_mm, female_small.tets).sum() / 1e6

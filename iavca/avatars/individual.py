@@ -18,8 +18,8 @@ body with the base mesh's vertex order) and its joint centres:
 5. a quality repair (:func:`iavca.smoothing.improve_quality`, joint nodes fixed): first
    inverted elements are untangled (skin and bone-surface nodes may slide along their
    surfaces there; what stays inverted goes to :func:`iavca.untangling.untangle_region`, the
-   standard anatomy's element shapes as targets), then poor elements improved with skin and
-   bones fixed.
+   standard anatomy's element shapes as targets), then poor elements improved with bones
+   fixed and skin nodes sliding along the skin by at most ``SKIN_SLIDE_EDGES``.
 """
 
 from __future__ import annotations
@@ -57,6 +57,10 @@ MIN_AFFINE_SPREAD_MM = 6.0
 MIN_MAPPED_NODES = 130
 #: Depth over which the skin's own movement (beyond the spline's) fades out, mm.
 SKIN_LAYER_MM = 30.0
+#: In the last quality stage skin nodes slide in the skin's tangent plane by at most this many
+#: mean edge lengths (a quarter edge, ~2 mm at standard: off the target skin by under 0.1 mm
+#: where its radius of curvature is 20 mm or more; at sharper creases they stay fixed).
+SKIN_SLIDE_EDGES = 0.25
 
 
 @dataclass(frozen=True)
@@ -210,8 +214,8 @@ def individualize(std: StandardAnatomy, skin_mm: np.ndarray, skin_triangles: np.
     inverted_before = int(np.sum(scaled_jacobians(out, model.tets) <= 0.0))
     # repair, in two stages: untangle inverted elements, letting skin and bone-surface nodes
     # slide along their surfaces where they must (toes that crowd on the target skin, a foot
-    # bone close to the sole), then improve poor elements with skin and bones fixed. Joint
-    # nodes never move.
+    # bone close to the sole), then improve poor elements with bones fixed and the skin nodes
+    # sliding a little along the skin. Joint nodes never move.
     fixed = np.zeros(len(src), bool)
     fixed[joint_nodes] = True
     normals = interface_normals(model, materials=mesher_regions(model.labels))
@@ -226,9 +230,10 @@ def individualize(std: StandardAnatomy, skin_mm: np.ndarray, skin_triangles: np.
             bound = UNTANGLE_BOUND_EDGES * mean_edge_lengths(model)
             model = model.with_nodes(untangle_region(model, src, fixed, bound, rings=UNTANGLE_RINGS, sj=sj).nodes_mm)
     fixed |= bone_node
-    fixed[skin_nodes] = True
     normals[fixed] = 0.0
-    repaired = improve_quality(model, fixed, sweeps=quality_sweeps, normals=normals, n_random=8)
+    slide = np.full(len(src), np.inf)  # skin nodes slide along the skin, a little
+    slide[skin_nodes] = SKIN_SLIDE_EDGES * mean_edge_lengths(model)[skin_nodes]
+    repaired = improve_quality(model, fixed, sweeps=quality_sweeps, normals=normals, n_random=8, max_move_mm=slide)
     model = model.with_nodes(repaired.nodes_mm)
     q = assess(model)
     report = IndividualReport(n_centres, inverted_before, q.n_inverted, q.share_sj_below_threshold, q.min_dihedral_deg, time.perf_counter() - start)

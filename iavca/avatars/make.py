@@ -28,7 +28,7 @@ from .surface import repair
 log = logging.getLogger(__name__)
 
 #: Bump when the individualization method changes results (invalidates cached avatars).
-METHOD_VERSION = 2
+METHOD_VERSION = 3
 
 
 def cache_dir() -> Path:

@@ -11,9 +11,11 @@ Steps, each a function below:
 2. the anatomy placed from those joints and fitted inside the skin (:mod:`.anatomy`);
 3. one TetGen run over the skin, every structure surface and the joint centres (inserted as
    mesh nodes: the report's joint-centre nodes), with a region seed per structure;
-4. the mediastinum labelled (a region, no surface); the soft tissue split by depth into skin,
+4. the flat tets TetGen leaves on the skin with two faces on it removed (:mod:`.caps`: no node
+   move can mend them; the skin edge between their faces is flipped);
+5. the mediastinum labelled (a region, no surface); the soft tissue split by depth into skin,
    subcutaneous fat and muscle (``tissues.toml``);
-5. sliver removal by quality-constrained node moves (:mod:`iavca.smoothing`): free nodes
+6. sliver removal by quality-constrained node moves (:mod:`iavca.smoothing`): free nodes
    anywhere, interface nodes along their interface, the MakeHuman skin vertices never (a clustered
    skin's vertices slide along it too: they are embedded in the MakeHuman skin afterwards).
 
@@ -38,6 +40,7 @@ from ..quality import assess
 from ..smoothing import improve_quality, interface_normals
 from . import anatomy
 from .bodies import BodySpec, BodySurface, joint_centres
+from .caps import drop_caps
 from .makehuman import DM_TO_MM, MacroParameters, MakeHumanAssets
 from .store import data_path, joint_node_sets, save
 from .surface import polydata, repair
@@ -240,6 +243,8 @@ def build(res: Resolution, body: StandardBody | None = None, assets: MakeHumanAs
                          clearance_mm=res.clearance_mm)
     inserted = _joints_inside(body.joints_mm, skin_v, skin_f)
     nodes, tets, labels = tetrahedralize(skin_v, skin_f, fitted, inserted, res)
+    keep = drop_caps(nodes, tets)  # flat tets on the skin: no node move can mend them
+    tets, labels = tets[keep], labels[keep]
     ids = anatomy.label_ids()
     names = {v: k for k, v in ids.items()}
     labels = anatomy.label_regions(labels, nodes[tets].mean(axis=1), placed, SOFT_LABEL)
