@@ -25,7 +25,7 @@ from pathlib import Path
 
 from .data import read_toml_file
 from .errors import InputError
-from .pipeline import DEFAULT_DEFORMER
+from .pipeline import DEFAULT_DEFORMER, stream_positions
 
 log = logging.getLogger(__name__)
 
@@ -205,13 +205,7 @@ def _write_case(case: Case, out: Path, result, *, model=None, error: Exception |
     if error is None:
         times, results = result
         frames = []  # the frame results; a motion's without their positions, which stream to its XDMF
-
-        def positions():
-            for f in results:
-                frames.append(f if case.pose else f.without_positions())
-                yield f.nodes_mm
-
-        _write_outputs(case, tmp, model, times, positions())
+        _write_outputs(case, tmp, model, times, stream_positions(results, frames, keep_positions=bool(case.pose)))
         worst = {
             "inverted": max(f.quality.n_inverted for f in frames),
             "share_sj_below_0_2": max(f.quality.share_sj_below_threshold for f in frames),

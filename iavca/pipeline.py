@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -46,17 +46,19 @@ MAX_REPAIR_MOVE_EDGES = 1.0
 MAX_SKIN_MOVE_EDGES = 1.0
 #: Free nodes within this many element rings of the inverted elements are moved.
 REPAIR_RINGS = 1
-#: Elements below this scaled Jacobian are repaired ...
+#: The repair's regions grow around the elements below this scaled Jacobian, and it is done
+#: when every element reaches it ...
 UNTANGLED_SJ = 1e-3
-#: ... or below this share of their rest scaled Jacobian, if that is lower: a sliver of the
-#: avatar itself is not worked on in every frame for staying a sliver.
+#: ... or this share of its rest scaled Jacobian, if that is lower: a frame is not worked on
+#: again and again for a sliver of the avatar itself staying a sliver.
 REST_SJ_SHARE = 0.5
 #: The first pass (skin fixed) is kept short: what it leaves mostly needs the skin freed.
 FIRST_PASS = {"stages": 2, "iterations": 100}
 #: The passes that free the skin nodes of elements still inverted: (element rings, how far an
-#: interior soft-tissue node may move in mean edge lengths). The last lets a node pressed
-#: against a bone face of another segment (knee and hip at deep flexion) slide farther.
-SKIN_PASSES = ((1, MAX_REPAIR_MOVE_EDGES), (2, 2.0 * MAX_REPAIR_MOVE_EDGES))
+#: interior soft-tissue node may move in mean edge lengths, element rings around them whose
+#: skin nodes are freed too). The later ones let a node pressed against a bone face of another
+#: segment (knee and hip at deep flexion) slide farther, and the skin around a fold give way.
+SKIN_PASSES = ((1, MAX_REPAIR_MOVE_EDGES, 0), (2, 2.0 * MAX_REPAIR_MOVE_EDGES, 0), (2, 3.0 * MAX_REPAIR_MOVE_EDGES, 2))
 
 
 @dataclass(frozen=True)
@@ -96,7 +98,7 @@ class Repositioner:
     deformer_name: str
     assessor: PoseAssessor
     edges_mm: np.ndarray  # (N,) mean edge length around each node at rest: the repair's scale
-    repair_below: np.ndarray  # (M,) scaled Jacobian below which an element is repaired (repair_thresholds)
+    repair_below: np.ndarray  # (M,) scaled Jacobian each element of a repaired frame must reach (repair_thresholds)
 
     def pose(self, values_si: dict, name: str = "", *, repair: bool = True, warm_start: FrameResult | None = None) -> FrameResult:
         """Reposition to model coordinate values (SI units, as :meth:`Skeleton.resolve`).
@@ -163,6 +165,17 @@ class Repositioner:
         return deformed, sj
 
 
+def stream_positions(results: Iterable[FrameResult], kept: list, *, keep_positions: bool, after=None) -> Iterator[np.ndarray]:
+    """Yield each frame result's node positions (N, 3) mm, appending the result to ``kept``
+    (without its positions unless ``keep_positions``: a motion streams them to its XDMF
+    series and keeps only the figures); ``after()`` is called once per frame (a progress bar)."""
+    for result in results:
+        kept.append(result if keep_positions else result.without_positions())
+        if after is not None:
+            after()
+        yield result.nodes_mm
+
+
 def pose_frames(skeleton, name: str) -> tuple[list[float], list]:
     """([0.0], [resolved values]) of a named pose; a pose shipped as a motion (walking,
     running) gives its middle frame."""
@@ -189,7 +202,7 @@ def motion_frames(skeleton, path, *, map_name: str | None = None, start_s: float
 
 
 def repair_thresholds(rest_sj: np.ndarray) -> np.ndarray:
-    """(M,) the scaled Jacobian below which each element of a frame is repaired:
+    """(M,) the scaled Jacobian each element of a repaired frame must reach:
     ``UNTANGLED_SJ``, or ``REST_SJ_SHARE`` of its rest scaled Jacobian ``rest_sj`` (M,) if that
     is lower (always above 0: an inverted element is always repaired)."""
     return np.minimum(UNTANGLED_SJ, REST_SJ_SHARE * np.asarray(rest_sj, dtype=float))
@@ -210,28 +223,31 @@ def repair_frame(posed: FEModel, parts: Parts, rest_mm: np.ndarray, edges_mm: np
     :param sj: (M,) the scaled Jacobians of the positions the repair starts from, if known.
     :param start_mm: (N, 3) where the repair starts (e.g. the previous frame's repair offsets
         added; within the bounds of ``posed``), else at ``posed``'s nodes.
-    :param below: the scaled Jacobian below which an element is repaired, for all or (M,) per
-        element (:func:`repair_thresholds`).
+    :param below: the scaled Jacobian each element must reach, for all or (M,) per element
+        (:func:`repair_thresholds`): a pass follows while one is below it. The regions grow
+        around every element below ``UNTANGLED_SJ``.
     """
     bone = parts.segmentation.node_is_bone
     skin = np.zeros(posed.n_nodes, bool)
     skin[posed.boundary_nodes] = True
     fixed = bone | skin
     start = posed if start_mm is None else posed.with_nodes(start_mm)
-    result = untangle_region(start, rest_mm, fixed, MAX_REPAIR_MOVE_EDGES * edges_mm, rings=REPAIR_RINGS, threshold=below, sj=sj,
+    result = untangle_region(start, rest_mm, fixed, MAX_REPAIR_MOVE_EDGES * edges_mm, rings=REPAIR_RINGS, threshold=UNTANGLED_SJ, target=below, sj=sj,
                              origin_mm=posed.nodes_mm, **FIRST_PASS)
-    for rings, interior_edges in SKIN_PASSES:
+    for rings, interior_edges, skin_rings in SKIN_PASSES:
         left = np.flatnonzero(result.scaled_jacobians < below)
         if not left.size:
             break
         around = np.unique(posed.tets[left])
+        for _ in range(skin_rings):
+            around = np.unique(posed.tets[posed.node_elements.of_many(around)])
         freed = around[skin[around] & ~bone[around] & fixed[around]]  # bone nodes never move
         fixed = fixed.copy()
         fixed[freed] = False
         log.info("repair: %d elements still inverted; freeing %d more skin nodes around them", left.size, freed.size)
         limit = np.where(skin, MAX_SKIN_MOVE_EDGES, interior_edges) * edges_mm
-        result = untangle_region(posed.with_nodes(result.nodes_mm), rest_mm, fixed, limit, rings=rings, threshold=below,
-                                 sj=result.scaled_jacobians, origin_mm=posed.nodes_mm)
+        result = untangle_region(posed.with_nodes(result.nodes_mm), rest_mm, fixed, limit, rings=rings, threshold=UNTANGLED_SJ,
+                                 target=below, sj=result.scaled_jacobians, origin_mm=posed.nodes_mm)
     return result.nodes_mm, result.scaled_jacobians
 
 

@@ -68,7 +68,7 @@ def cmd_repose(args: argparse.Namespace) -> int:
     from .io.atomic import write_text_atomic
     from .interleave import usable_cpus
     from .io.xdmf_series import write_series
-    from .pipeline import prepare
+    from .pipeline import prepare, stream_positions
     from .segment_cli import load_avatar
 
     if not args.pose and not args.motion:
@@ -90,17 +90,16 @@ def cmd_repose(args: argparse.Namespace) -> int:
             task = bar.add_task(f"{name}", total=len(resolved))
             labels = [name] if not is_motion else [f"{name}[{k}]" for k in range(len(resolved))]
 
-            def positions():
-                for fr in rep.poses((r.values for r in resolved), labels, workers=workers if is_motion else 1):
-                    results.append(fr if not is_motion else fr.without_positions())
-                    bar.advance(task)
-                    bar.refresh()
-                    yield fr.nodes_mm
+            def advance():
+                bar.advance(task)
+                bar.refresh()
 
+            frames = rep.poses((r.values for r in resolved), labels, workers=workers if is_motion else 1)
+            positions = stream_positions(frames, results, keep_positions=not is_motion, after=advance)
             if is_motion:
-                write_series(out / f"{name}.xdmf", model.tets, model.labels, times, positions(), overwrite=True)
+                write_series(out / f"{name}.xdmf", model.tets, model.labels, times, positions, overwrite=True)
             else:
-                single = list(positions())
+                single = list(positions)
         for k, fr in enumerate(results):
             label = name if not is_motion else f"{name}[{k}] t={times[k]:.3f}"
             rows.append(_row(label, fr))
