@@ -17,6 +17,7 @@ import logging
 
 import numpy as np
 
+from ..errors import ModelError
 from ..quality import scaled_jacobians
 
 log = logging.getLogger(__name__)
@@ -28,9 +29,10 @@ _FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
 def _boundary(tets: np.ndarray) -> tuple[np.ndarray, set[tuple[int, int]]]:
     """((M, 4) bool: which faces of each tet are on the boundary, the boundary edges as sorted
     node pairs)."""
-    faces = np.sort(tets[:, _FACES].reshape(-1, 3), axis=1)
-    _, inverse, counts = np.unique(faces, axis=0, return_inverse=True, return_counts=True)
-    on = (counts[inverse.ravel()] == 1).reshape(-1, 4)
+    faces = np.sort(tets[:, _FACES].reshape(-1, 3), axis=1).astype(np.int64)
+    key = (faces[:, 0] << 42) | (faces[:, 1] << 21) | faces[:, 2]  # node indices below 2**21
+    _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+    on = (counts[inverse] == 1).reshape(-1, 4)
     boundary = faces[on.ravel()]
     edges = np.sort(np.vstack([boundary[:, [0, 1]], boundary[:, [1, 2]], boundary[:, [0, 2]]]), axis=1)
     return on, set(map(tuple, np.unique(edges, axis=0).tolist()))
@@ -52,6 +54,8 @@ def drop_caps(nodes_mm: np.ndarray, tets: np.ndarray, *, threshold: float = 0.2,
     (the surface stays manifold) and each of its nodes belongs to another kept tet. Tets
     sharing a face are never removed in the same round.
     """
+    if len(nodes_mm) >= 2**21:
+        raise ModelError(f"surface caps: meshes of up to 2**21 nodes are handled, not {len(nodes_mm)}")
     keep = np.ones(len(tets), bool)
     sj = scaled_jacobians(nodes_mm, tets)
     for _ in range(rounds):
