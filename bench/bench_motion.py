@@ -2,7 +2,7 @@
 `iavca repose` on a preset, the shipped walking cycle resampled to the number of frames asked
 for, XDMF series and quality report written; prints the stage times and per-frame figures.
 
-    .venv/bin/python bench/bench_motion.py [--preset male_average] [--frames 100] [--resolution standard]
+    .venv/bin/python bench/bench_motion.py [--preset male_average] [--frames 100] [--resolution standard] [--workers N]
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 from iavca.cli import main as iavca_main
+from iavca.interleave import usable_cpus
 from iavca.skeleton.motion import read_motion
 
 
@@ -23,6 +24,7 @@ def main() -> None:
     ap.add_argument("--preset", default="male_average")
     ap.add_argument("--frames", type=int, default=100)
     ap.add_argument("--resolution", default="standard")
+    ap.add_argument("--workers", type=int, help="worker processes (default: iavca repose's, the usable CPUs)")
     args = ap.parse_args()
     walking = Path(__file__).resolve().parents[1] / "skeletons" / "poses" / "walking.mot"
     span = float(read_motion(walking).times_s[-1])
@@ -31,14 +33,15 @@ def main() -> None:
         out = Path(tmp) / "motion"
         start = time.perf_counter()
         code = iavca_main(["-q", "repose", f"preset:{args.preset}", "--resolution", args.resolution, "--motion", str(walking), "--rate", f"{rate:.9g}",
-                           "-o", str(out)])
+                           "-o", str(out), *(["--workers", str(args.workers)] if args.workers else [])])
         total = time.perf_counter() - start
         records = json.loads((out / "quality.json").read_text())["records"]
         size_mb = sum(p.stat().st_size for p in out.iterdir()) / 1e6
     seconds = [r["seconds"] for r in records]
     print(f"{args.preset} ({args.resolution}), walking resampled to {len(records)} frames at {rate:.1f} Hz; exit status {code}")
-    print(f"end to end {total:.1f} s (target 15 s for 100 frames); frames {sum(seconds):.1f} s: first {seconds[0]:.2f} s, "
-          f"median {statistics.median(seconds):.2f} s, max {max(seconds):.2f} s; the rest (avatar, skeleton, fit, writing) {total - sum(seconds):.1f} s")
+    workers = args.workers or usable_cpus()
+    print(f"end to end {total:.1f} s (target 15 s for 100 frames) on {workers} worker process(es); frames {sum(seconds):.1f} s of compute "
+          f"(summed over the workers): first {seconds[0]:.2f} s, median {statistics.median(seconds):.2f} s, max {max(seconds):.2f} s")
     print(f"inverted after the gate: max {max(r['n_inverted'] for r in records)} (before: {min(r['inverted_before_repair'] for r in records)}-"
           f"{max(r['inverted_before_repair'] for r in records)}); SJ < 0.2: {100 * max(r['share_sj_below_threshold'] for r in records):.2f} % at most; "
           f"soft nodes in bone: max {max(r['soft_nodes_inside_bone'] for r in records)}; skin moved by the repair: max {max(r['skin_repair_mm'] for r in records):.1f} mm")

@@ -54,6 +54,15 @@ def test_no_room_gives_none(ball):
     assert largest_ellipsoid(Space(ball, clearance_mm=150.0)) is None
 
 
+def test_an_anatomy_without_room_for_a_structure_is_refused_by_name(ball):
+    from iavca.avatars.anatomy import AnatomyError, _required
+
+    with pytest.raises(AnatomyError, match="there is no room for Skull in this body"):
+        _required(largest_ellipsoid(Space(ball, clearance_mm=150.0)), "Skull")
+    found = largest_ellipsoid(Space(ball, clearance_mm=10.0))
+    assert _required(found, "Skull") is found
+
+
 def test_lateral_clearance_narrows_the_ellipsoid_sideways_only(ball):
     plain = largest_ellipsoid(Space(ball, clearance_mm=10.0), tilt=False)
     narrow = largest_ellipsoid(Space(ball, clearance_mm=10.0, lateral_mm=20.0), tilt=False)
