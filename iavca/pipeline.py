@@ -9,8 +9,8 @@ coordinate values (an OpenSim pose) to node positions and a :class:`FrameResult`
 
 Quality gate: a frame with inverted elements is repaired by moving soft-tissue nodes (bones and
 skin fixed; simultaneous untangling and smoothing, :mod:`iavca.untangling`), then, for the
-elements still inverted, their skin nodes too, by at most one edge length (the largest skin
-move is reported); bone nodes never move. What cannot be repaired stays
+elements still inverted, their skin nodes too, by at most one edge length (three in the last
+resort; the largest skin move is reported); bone nodes never move. What cannot be repaired stays
 counted in the result, and the caller decides (the CLI exits non-zero in ``--strict`` mode and
 says so loudly).
 """
@@ -56,9 +56,12 @@ REST_SJ_SHARE = 0.5
 FIRST_PASS = {"stages": 2, "iterations": 100}
 #: The passes that free the skin nodes of elements still inverted: (element rings, how far an
 #: interior soft-tissue node may move in mean edge lengths, element rings around them whose
-#: skin nodes are freed too). The later ones let a node pressed against a bone face of another
-#: segment (knee and hip at deep flexion) slide farther, and the skin around a fold give way.
-SKIN_PASSES = ((1, MAX_REPAIR_MOVE_EDGES, 0), (2, 2.0 * MAX_REPAIR_MOVE_EDGES, 0), (2, 3.0 * MAX_REPAIR_MOVE_EDGES, 2))
+#: skin nodes are freed too, how far a freed skin node may move in mean edge lengths). The
+#: later ones let a node pressed against a bone face of another segment (knee and hip at deep
+#: flexion) slide farther, and the skin around a fold give way (the last resort, three edge
+#: lengths: the fold at the front of the crotch in sitting and squatting).
+SKIN_PASSES = ((1, MAX_REPAIR_MOVE_EDGES, 0, MAX_SKIN_MOVE_EDGES), (2, 2.0 * MAX_REPAIR_MOVE_EDGES, 0, MAX_SKIN_MOVE_EDGES),
+               (2, 3.0 * MAX_REPAIR_MOVE_EDGES, 2, MAX_SKIN_MOVE_EDGES), (2, 5.0 * MAX_REPAIR_MOVE_EDGES, 3, 3.0 * MAX_SKIN_MOVE_EDGES))
 
 
 @dataclass(frozen=True)
@@ -216,9 +219,9 @@ def repair_frame(posed: FEModel, parts: Parts, rest_mm: np.ndarray, edges_mm: np
     elements stay inverted (most then have three or four nodes on the skin:
     thin elements at a skin fold), their skin nodes are freed as well, in up to
     ``len(SKIN_PASSES)`` passes over wider regions. No node ends farther from its deformed
-    position than ``MAX_REPAIR_MOVE_EDGES`` (twice that in the last pass; a freed skin node
-    ``MAX_SKIN_MOVE_EDGES``) of its mean edge length (``edges_mm`` (N,), at rest). Bone nodes
-    never move.
+    position than ``MAX_REPAIR_MOVE_EDGES`` of its mean edge length (``edges_mm`` (N,), at
+    rest) in the first pass, and than the bounds of ``SKIN_PASSES`` in the later ones (the
+    last resort: interior nodes five, skin nodes three). Bone nodes never move.
 
     :param sj: (M,) the scaled Jacobians of the positions the repair starts from, if known.
     :param start_mm: (N, 3) where the repair starts (e.g. the previous frame's repair offsets
@@ -234,7 +237,7 @@ def repair_frame(posed: FEModel, parts: Parts, rest_mm: np.ndarray, edges_mm: np
     start = posed if start_mm is None else posed.with_nodes(start_mm)
     result = untangle_region(start, rest_mm, fixed, MAX_REPAIR_MOVE_EDGES * edges_mm, rings=REPAIR_RINGS, threshold=UNTANGLED_SJ, target=below, sj=sj,
                              origin_mm=posed.nodes_mm, **FIRST_PASS)
-    for rings, interior_edges, skin_rings in SKIN_PASSES:
+    for rings, interior_edges, skin_rings, skin_edges in SKIN_PASSES:
         left = np.flatnonzero(result.scaled_jacobians < below)
         if not left.size:
             break
@@ -245,7 +248,7 @@ def repair_frame(posed: FEModel, parts: Parts, rest_mm: np.ndarray, edges_mm: np
         fixed = fixed.copy()
         fixed[freed] = False
         log.info("repair: %d elements still inverted; freeing %d more skin nodes around them", left.size, freed.size)
-        limit = np.where(skin, MAX_SKIN_MOVE_EDGES, interior_edges) * edges_mm
+        limit = np.where(skin, skin_edges, interior_edges) * edges_mm
         result = untangle_region(posed.with_nodes(result.nodes_mm), rest_mm, fixed, limit, rings=rings, threshold=UNTANGLED_SJ,
                                  target=below, sj=result.scaled_jacobians, origin_mm=posed.nodes_mm)
     return result.nodes_mm, result.scaled_jacobians

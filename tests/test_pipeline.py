@@ -78,8 +78,8 @@ def test_quality_gate_untangles_walking_and_moves_skin_only_a_little(tmp_path):
     edges = mean_edge_lengths(model)
     assert np.array_equal(rep.edges_mm, edges)
     move = np.linalg.norm(result.nodes_mm - deformed, axis=1)
-    assert np.all(move[skin] <= MAX_SKIN_MOVE_EDGES * edges[skin] + 1e-9)
-    assert np.all(move <= max(MAX_SKIN_MOVE_EDGES, MAX_REPAIR_MOVE_EDGES, *(p[1] for p in SKIN_PASSES)) * edges + 1e-9)
+    assert np.all(move[skin] <= max(MAX_SKIN_MOVE_EDGES, *(p[3] for p in SKIN_PASSES)) * edges[skin] + 1e-9)
+    assert np.all(move <= max(MAX_SKIN_MOVE_EDGES, MAX_REPAIR_MOVE_EDGES, *(p[1] for p in SKIN_PASSES), *(p[3] for p in SKIN_PASSES)) * edges + 1e-9)
     moved_nodes, offsets = result.repair_moves
     assert np.array_equal(np.flatnonzero(move > 0), moved_nodes) and np.allclose(deformed[moved_nodes] + offsets, result.nodes_mm[moved_nodes])
     # the same frame again, started from this repair (as a motion's next frame is): nothing left to do
