@@ -87,7 +87,10 @@ def test_small_plan_runs_and_resumes(tmp_path, cluster):
         assert meta["content_hash"] and meta["quality"]["bone_rigidity_error_mm"] < 1e-6 and meta["frames"] == 1
         assert (out / "cases" / name / f"{name.split('__')[-1]}.vtu").is_file()
     with open(out / "summary.csv") as fh:
-        assert len(list(csv.DictReader(fh))) == 4
+        summary = list(csv.DictReader(fh))
+    assert len(summary) == 4
+    for row in summary:  # every target figure of the quality table, per case
+        assert int(row["soft_nodes_inside_bone"]) >= 0 and float(row["skin_repair_mm"]) >= 0.0 and float(row["bone_rigidity_error_mm"]) < 1e-6
     assert (out / "summary.png").stat().st_size > 1000
     import matplotlib.pyplot as plt
 
