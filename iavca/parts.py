@@ -348,25 +348,22 @@ def standard_element_parts(std) -> ElementParts:
     import json
 
     from .avatars.anatomy import tissue_table
-    from .io.atomic import atomic_outputs
-    from .weights import weights_cache_dir
+    from .avatars.make import cache_dir
+    from .cache import cached_arrays
 
     text = json.dumps({"anatomy": std.version, "rules": rules(), "tissues": tissue_table(), "iavca": importlib.metadata.version("iavca")},
                       sort_keys=True, default=str)
-    path = weights_cache_dir().parent / "parts" / f"parts_{std.resolution}_{hashlib.sha256(text.encode()).hexdigest()[:16]}.npz"
-    if path.is_file():
-        try:
-            with np.load(path) as saved:
-                carried = ElementParts(saved["element_part"], saved["element_region"], tuple(str(n) for n in saved["names"]))
-            if carried.element_part.shape == (len(std.tets),) and carried.element_region.shape == carried.element_part.shape:
-                log.info("standard anatomy's parts from the cache: %s", path)
-                return carried
-        except (OSError, ValueError, KeyError) as exc:
-            log.warning("cached parts %s unreadable (%s); segmenting again", path, exc)
-    parts = standard_parts(std, weights=False)
-    with atomic_outputs(path, overwrite=True) as out:
-        np.savez(out.path, element_part=parts.element_part, element_region=parts.element_region, names=np.array(parts.names))
-    return ElementParts(parts.element_part, parts.element_region, parts.names)
+
+    def segment_standard() -> dict[str, np.ndarray]:
+        parts = standard_parts(std, weights=False)
+        return {"element_part": parts.element_part, "element_region": parts.element_region, "names": np.array(parts.names)}
+
+    def fits(a: dict[str, np.ndarray]) -> bool:
+        return a["element_part"].shape == (len(std.tets),) and a["element_region"].shape == a["element_part"].shape
+
+    path = cache_dir() / "parts" / f"parts_{std.resolution}_{hashlib.sha256(text.encode()).hexdigest()[:16]}.npz"
+    saved = cached_arrays(path, segment_standard, fits, "standard anatomy's parts", logger=log)
+    return ElementParts(saved["element_part"], saved["element_region"], tuple(str(n) for n in saved["names"]))
 
 
 def parts_for(model: FEModel, joints_mm: dict[str, np.ndarray]) -> Parts:

@@ -113,23 +113,19 @@ def cached_harmonic_weights(model: FEModel, node_segment: np.ndarray, free: np.n
     elements), these segments and this region were solved before, else solved and cached
     (keyed by their SHA-256, ``WEIGHTS_VERSION`` and the iavca version; written atomically). A
     cache file that cannot be read is solved again."""
-    from .io.atomic import atomic_outputs
+    from .cache import cached_arrays
 
     digest = hashlib.sha256()
     for part in (model.nodes_mm, model.tets, np.asarray(node_segment, np.int64), np.asarray(free, bool)):
         digest.update(np.ascontiguousarray(part).tobytes())
     digest.update(f"{max_influences}/{WEIGHTS_VERSION}/{importlib.metadata.version('iavca')}".encode())
-    path = weights_cache_dir() / f"harmonic_{digest.hexdigest()[:24]}.npz"
-    if path.is_file():
-        try:
-            with np.load(path) as saved:
-                segs, weights = saved["influences"], saved["weights"]
-            if segs.shape == (model.n_nodes, max_influences) and weights.shape == segs.shape:
-                log.info("harmonic weights from the cache: %s", path)
-                return segs, weights
-        except (OSError, ValueError, KeyError) as exc:
-            log.warning("cached harmonic weights %s unreadable (%s); solving again", path, exc)
-    segs, weights = harmonic_weights(model, node_segment, free, max_influences=max_influences)
-    with atomic_outputs(path, overwrite=True) as out:
-        np.savez(out.path, influences=segs, weights=weights)
-    return segs, weights
+
+    def solve() -> dict[str, np.ndarray]:
+        segs, weights = harmonic_weights(model, node_segment, free, max_influences=max_influences)
+        return {"influences": segs, "weights": weights}
+
+    def fits(a: dict[str, np.ndarray]) -> bool:
+        return a["influences"].shape == (model.n_nodes, max_influences) and a["weights"].shape == a["influences"].shape
+
+    saved = cached_arrays(weights_cache_dir() / f"harmonic_{digest.hexdigest()[:24]}.npz", solve, fits, "harmonic weights", logger=log)
+    return saved["influences"], saved["weights"]
