@@ -142,12 +142,14 @@ class BoneInsideTest:
         owner = segmentation.node_segment[bone_tets]
         one = (owner == owner[:, :1]).all(axis=1)
         self.mixed = bone_tets[~one]
-        self.locators = {int(s): TetLocator(rest.nodes_mm, bone_tets[one & (owner[:, 0] == s)]) for s in np.unique(owner[one, 0])}
-        # a sphere around each segment's bone at rest: only soft nodes in it are tested
-        self.spheres = {}
-        for s in self.locators:
-            corners = rest.nodes_mm[bone_tets[one & (owner[:, 0] == s)]].reshape(-1, 3)
+        # per segment: the search structure of its bone at rest and a sphere around it (only
+        # soft nodes in the sphere are tested)
+        self.locators, self.spheres = {}, {}
+        for s in np.unique(owner[one, 0]).tolist():
+            tets = bone_tets[one & (owner[:, 0] == s)]
+            corners = rest.nodes_mm[tets].reshape(-1, 3)
             centre = corners.mean(axis=0)
+            self.locators[s] = TetLocator(rest.nodes_mm, tets)
             self.spheres[s] = (centre, float(np.linalg.norm(corners - centre, axis=1).max()) + 1e-3)
         # soft nodes of each segment inside its own bone at rest: they stay so while they move with it
         rest_soft = rest.nodes_mm[self.soft]

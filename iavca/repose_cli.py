@@ -64,9 +64,9 @@ def _frames(skeleton, args):
 def cmd_repose(args: argparse.Namespace) -> int:
     from rich.progress import Progress
 
+    from .interleave import usable_cpus
     from .io import write_model
     from .io.atomic import write_text_atomic
-    from .interleave import usable_cpus
     from .io.xdmf_series import write_series
     from .pipeline import prepare, stream_positions
     from .segment_cli import load_avatar

@@ -144,7 +144,7 @@ def _cofactors(s: list[list[np.ndarray]]) -> tuple[list[list[np.ndarray]], np.nd
 
 
 def untangle_region(model: FEModel, rest_mm: np.ndarray, fixed: np.ndarray, max_move_mm: np.ndarray, *, rings: int = 1,
-                    threshold: float | np.ndarray = 1e-3, stages: int = STAGES, iterations: int = ITERATIONS, sj: np.ndarray | None = None,
+                    threshold: float = 1e-3, stages: int = STAGES, iterations: int = ITERATIONS, sj: np.ndarray | None = None,
                     origin_mm: np.ndarray | None = None, target: float | np.ndarray | None = None) -> UntangleResult:
     """Untangle the elements of ``model`` (its nodes: the deformed positions) whose scaled
     Jacobian is below ``threshold``, moving the free nodes around them.
@@ -154,19 +154,17 @@ def untangle_region(model: FEModel, rest_mm: np.ndarray, fixed: np.ndarray, max_
     :param max_move_mm: (N,) each free node stays within this distance of where it starts (of
         ``origin_mm`` (N, 3) if given: where an earlier pass started; the nodes must be inside).
     :param rings: element rings around the inverted elements whose free nodes move.
-    :param threshold: the scaled Jacobian below which an element seeds the region, one for all
-        or (M,) one per element.
+    :param threshold: the scaled Jacobian below which an element seeds the region.
     :param target: the scaled Jacobian every element of the region should reach (one or (M,);
         default ``threshold``): the solve stops once none is below it, and the result counts
         the elements below it (e.g. lower for elements that were that poor at rest already).
     :param stages: solves with a shrinking ``delta``, each of at most ``iterations`` L-BFGS-B
-        iterations; a solve stops early once no element of the region is below ``threshold``.
+        iterations; a solve stops early once no element of the region is below ``target``.
     :param sj: (M,) the scaled Jacobians of ``model`` if already known.
     """
     nodes = model.nodes_mm
     sj = scaled_jacobians(nodes, model.tets) if sj is None else sj
-    threshold = np.broadcast_to(np.asarray(threshold, dtype=float), sj.shape)
-    target = threshold if target is None else np.broadcast_to(np.asarray(target, dtype=float), sj.shape)
+    target = np.broadcast_to(np.asarray(threshold if target is None else target, dtype=float), sj.shape)
     seeds = np.flatnonzero(sj < threshold)
     free, elements = region(model, seeds, fixed, rings) if seeds.size else (np.zeros(0, int), np.zeros(0, int))
     if not free.size:

@@ -70,14 +70,14 @@ def drop_caps(nodes_mm: np.ndarray, tets: np.ndarray, *, threshold: float = 0.2,
         removed = 0
         for c in candidates:
             tet = tets[index[c]]
-            exposed = tet[on[c]]  # the edge the two faces that become boundary share (their corners' opposite faces are the boundary ones)
-            if tuple(sorted(exposed.tolist())) in edges or np.any(uses[tet] < 2):
+            exposed = tuple(sorted(tet[on[c]].tolist()))  # the edge the two faces that become boundary share (their corners' opposite faces are the boundary ones)
+            if exposed in edges or np.any(uses[tet] < 2):
                 continue
             inner = [tuple(sorted(tet[_FACES[k]].tolist())) for k in np.flatnonzero(~on[c])]
             if any(f in taken_faces for f in inner):  # a neighbour is removed this round
                 continue
             taken_faces.update(inner)
-            edges.add(tuple(sorted(exposed.tolist())))  # now a boundary edge: no other removal may expose it again
+            edges.add(exposed)  # now a boundary edge: no other removal may expose it again
             keep[index[c]] = False
             uses[tet] -= 1
             removed += 1
