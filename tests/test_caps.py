@@ -29,3 +29,12 @@ def test_drop_caps_removes_flat_surface_tets_and_keeps_the_surface_manifold():
     assert np.all(count == 2)  # every boundary edge between exactly two boundary faces
     assert np.array_equal(np.unique(kept), np.arange(len(points)))  # every node still used
     assert np.sum(scaled_jacobians(points, kept) < 0.2) < np.sum(sj < 0.2)
+
+
+def test_a_mesh_too_large_for_the_face_keys_is_refused():
+    import pytest
+
+    from iavca.errors import ModelError
+
+    with pytest.raises(ModelError, match="up to 2\\*\\*21 nodes are handled, not 2097152"):
+        drop_caps(np.zeros((2**21, 3)), np.array([[0, 1, 2, 3]]))
