@@ -15,7 +15,6 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from .model import FEModel
 from .quality import degenerate_elements, element_shapes, inverted_elements, label_volumes, min_max_dihedral, volumes_and_scaled_jacobians
@@ -100,20 +99,12 @@ class TetLocator:
 
     def _classify(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """((K,) strictly inside a tet, (K,) within ``TOUCH`` of one in barycentric terms)."""
+        from .kernels import classify_points
+
         inside, touching = np.zeros(len(points), bool), np.zeros(len(points), bool)
-        if not len(points):
-            return inside, touching
-        cell = self._flat(self._cells(points))
-        start, stop = self.cell_start[cell], self.cell_start[cell + 1]
-        counts = stop - start
-        pi = np.repeat(np.arange(len(points)), counts)
-        tj = self.cell_tets[np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts) + np.repeat(start, counts)]
-        lam = np.einsum("pij,pj->pi", self.inverse[tj], points[pi] - self.origin[tj])
-        ok, total = self.valid[tj], lam.sum(axis=1)
-        hit = ok & (lam > self.eps).all(axis=1) & (total < 1 - self.eps)
-        close = ok & (lam > -self.TOUCH).all(axis=1) & (total < 1 + self.TOUCH)
-        inside[pi[hit]] = True
-        touching[pi[close]] = True
+        if len(points):
+            classify_points(np.ascontiguousarray(points, dtype=np.float64), self.low, self.cell_mm, self.shape, self.cell_start, self.cell_tets,
+                            self.inverse, self.origin, self.valid, self.eps, self.TOUCH, inside, touching)
         return inside, touching
 
 
@@ -129,8 +120,9 @@ class BoneInsideTest:
     The bone elements of each segment move rigidly with it, so a soft node lies inside them
     exactly when its position taken back through the segment's rigid transform lies inside
     their rest shape: the rest-shape search structures are built once per segment. Bone
-    elements whose nodes belong to different segments (none on the embedded avatars) are
-    tested where they are.
+    elements whose nodes belong to different segments (on the embedded avatars ~1,200 at
+    standard resolution, in the vertebrae where the spine's segments meet) are tested where
+    they are.
     """
 
     def __init__(self, rest: FEModel, segmentation: Segmentation):
@@ -164,15 +156,16 @@ class BoneInsideTest:
             (:meth:`PoseAssessor.deviations` within ``RIGID_TOL_MM``): they keep their rest relation to that
             segment's bone and are not tested against it.
         """
+        from .kernels import within_sphere
+
         ordered = transforms.reorder(self.segments)
-        points = deformed_mm[self.soft]
+        points = np.ascontiguousarray(deformed_mm[self.soft], dtype=np.float64)
         inside = np.zeros(len(points), bool)
         with_own = np.zeros(len(points), bool) if rigid is None else rigid[self.soft]
-        tree = cKDTree(points, balanced_tree=False, compact_nodes=False)  # built each pose: the faster build wins
         for s, locator in self.locators.items():
             rotation, translation = ordered.rotations[s], ordered.translations_mm[s]
             centre, radius = self.spheres[s]
-            near = np.asarray(tree.query_ball_point(rotation @ centre + translation, radius), dtype=np.int64)
+            near = within_sphere(points, rotation @ centre + translation, radius)
             own = with_own[near] & (self.soft_segment[near] == s)
             test = near[~own]
             back = (points[test] - translation) @ rotation  # R^T (p - t), as rows
@@ -237,22 +230,33 @@ class PoseAssessor:
         self.bone_test = BoneInsideTest(rest, segmentation)
         owner = segmentation.node_segment[rest.tets]
         self.element_segment = np.where((owner == owner[:, :1]).all(axis=1), owner[:, 0], -1)
+        self._tets = np.ascontiguousarray(rest.tets, dtype=np.int64)  # the compiled loops' index types
+        self._node_segment = np.ascontiguousarray(segmentation.node_segment, dtype=np.int64)
         self.soft_tets = ~segmentation.node_is_bone[rest.tets].all(axis=1)
         self.rest_label_volumes = label_volumes(rest)
 
     def deviations(self, deformed_mm: np.ndarray, transforms: SegmentTransforms, nodes: np.ndarray | None = None) -> np.ndarray:
         """(N,) distance (mm, the largest coordinate difference) of each node from where its own
         segment's rigid transform puts it; of the ``nodes`` (K,) indices only, if given."""
+        from .kernels import rigid_deviations
+
         seg = self.segmentation
-        which = slice(None) if nodes is None else nodes
-        expected = transforms.reorder(seg.segments).apply(seg.node_segment[which], self.rest.nodes_mm[which])
-        return np.abs(deformed_mm[which] - expected).max(axis=1)
+        which = np.arange(self.rest.n_nodes) if nodes is None else np.ascontiguousarray(nodes, dtype=np.int64)
+        ordered = transforms.reorder(seg.segments)
+        out = np.empty(which.size)
+        rigid_deviations(np.ascontiguousarray(deformed_mm, dtype=np.float64), self.rest.nodes_mm, self._node_segment, ordered.rotations,
+                         ordered.translations_mm, which, out)
+        return out
 
     def shapes(self, deformed_mm: np.ndarray, transforms: SegmentTransforms) -> PoseShapes:
         """The :class:`PoseShapes` of a deformed pose (N, 3): only the elements whose nodes do
         not all move rigidly with one segment are measured; the others keep their rest shape."""
+        from .kernels import changed_elements
+
         deviation = self.deviations(deformed_mm, transforms)
-        changed = np.flatnonzero((self.element_segment < 0) | ~(deviation <= RIGID_TOL_MM)[self.rest.tets].all(axis=1))
+        changed = np.empty(len(self.rest.tets), bool)
+        changed_elements(self._tets, deviation <= RIGID_TOL_MM, self.element_segment, changed)
+        changed = np.flatnonzero(changed)
         return self._measured(deformed_mm, deviation, changed, self.rest_shapes.volumes_mm3.copy(), self.rest_shapes.scaled_jacobians.copy(), changed)
 
     def moved(self, shapes: PoseShapes, nodes_mm: np.ndarray, transforms: SegmentTransforms, moved: np.ndarray) -> PoseShapes:
@@ -267,7 +271,7 @@ class PoseAssessor:
         return self._measured(nodes_mm, deviation, np.flatnonzero(changed), shapes.volumes_mm3.copy(), shapes.scaled_jacobians.copy(), around)
 
     def _measured(self, nodes_mm, deviation, changed, volumes, sj, measure) -> PoseShapes:
-        volumes[measure], sj[measure] = volumes_and_scaled_jacobians(nodes_mm, self.rest.tets[measure])
+        volumes[measure], sj[measure] = volumes_and_scaled_jacobians(nodes_mm, self.rest.tets, measure)
         for a in (deviation, changed, volumes, sj):
             a.flags.writeable = False
         return PoseShapes(deviation, changed, volumes, sj)

@@ -58,21 +58,28 @@ def _sq(v: np.ndarray) -> np.ndarray:
 
 def signed_volumes(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
     """(M,) signed volume of each tet (units of ``nodes`` cubed); negative = inverted."""
-    return _volumes_from_corners(corners(nodes, tets))
-
-
-def _volumes_from_corners(p: np.ndarray) -> np.ndarray:
-    return _det(p[1] - p[0], p[2] - p[0], p[3] - p[0]) / 6.0
+    return volumes_and_scaled_jacobians(nodes, tets)[0]
 
 
 def scaled_jacobians(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
     """(M,) Verdict scaled Jacobian in [-1, 1]; 1 regular, <= 0 inverted or flat."""
-    return _sj_from_corners(corners(nodes, tets))
+    return volumes_and_scaled_jacobians(nodes, tets)[1]
 
 
-def volumes_and_scaled_jacobians(nodes: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """((M,) :func:`signed_volumes`, (M,) :func:`scaled_jacobians`) from one pass over the corners."""
-    return _sj_from_corners(corners(nodes, tets), with_volumes=True)
+def volumes_and_scaled_jacobians(nodes: np.ndarray, tets: np.ndarray, which: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """((K,) :func:`signed_volumes`, (K,) :func:`scaled_jacobians`) of the elements ``which``
+    (K,) indices of ``tets`` (M, 4) (default all), from one compiled pass over their corners
+    (:func:`iavca.kernels.volumes_and_sj`)."""
+    from .kernels import volumes_and_sj
+
+    nodes = np.ascontiguousarray(nodes, dtype=np.float64)
+    tets = np.ascontiguousarray(tets, dtype=np.int64).reshape(-1, 4)
+    which = np.arange(len(tets)) if which is None else np.ascontiguousarray(which, dtype=np.int64).ravel()
+    volumes, sj = np.empty(which.size), np.empty(which.size)
+    bad = volumes_and_sj(nodes, tets, which, volumes, sj)
+    if bad >= 0:
+        raise IndexError(f"element {which[bad]}: element or node index out of range ({len(tets)} elements, {len(nodes)} nodes)")
+    return volumes, sj
 
 
 def _sj_from_corners(p: np.ndarray, *, with_volumes: bool = False):
@@ -255,9 +262,8 @@ def inverted_elements(volumes_mm3: np.ndarray, sj: np.ndarray) -> np.ndarray:
 
 def element_shapes(nodes: np.ndarray, tets: np.ndarray) -> ElementShapes:
     """The :class:`ElementShapes` of ``tets`` over ``nodes``, from one gather of the corners."""
-    p = corners(nodes, tets)
-    dmin, dmax = _nan_min_max(_dihedrals_from_corners(p))
-    return ElementShapes(_volumes_from_corners(p), _sj_from_corners(p), dmin, dmax)
+    dmin, dmax = _nan_min_max(_dihedrals_from_corners(corners(nodes, tets)))
+    return ElementShapes(*volumes_and_scaled_jacobians(nodes, tets), dmin, dmax)
 
 
 def assess(model: FEModel, *, sj_threshold: float = SJ_THRESHOLD) -> QualityReport:

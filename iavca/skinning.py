@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from .errors import UnknownNameError
 from .transforms import SegmentTransforms
 
 
@@ -57,8 +58,12 @@ def dqs(points: np.ndarray, segments: np.ndarray, weights: np.ndarray, transform
     # shortest path: flip influences whose rotation lies in the other hemisphere of the first
     sign = np.where(np.einsum("nkc,nc->nk", qr, qr[:, 0]) < 0, -1.0, 1.0)
     ws = w * sign
-    br = np.einsum("nk,nkc->nc", ws, qr)
-    bd = np.einsum("nk,nkc->nc", ws, qd)
+    return _dq_move(points, np.einsum("nk,nkc->nc", ws, qr), np.einsum("nk,nkc->nc", ws, qd))
+
+
+def _dq_move(points: np.ndarray, br: np.ndarray, bd: np.ndarray) -> np.ndarray:
+    """(N, 3) ``points`` moved by their blended dual quaternions: real parts ``br`` (N, 4),
+    dual parts ``bd`` (N, 4), (w, x, y, z), not yet normalized."""
     norm = np.linalg.norm(br, axis=1, keepdims=True)
     c0 = br / norm
     ce = bd / norm
@@ -87,7 +92,7 @@ class SkinningPlan:
     """Points grouped by the set of segments they blend, so that a frame costs one small
     matrix product per segment of a group instead of a gather of one matrix per point.
 
-    Build it once (``fit``) from rest ``points`` (N, 3), ``segments`` (N, K) and ``weights``
+    Build it once (:meth:`build`) from rest ``points`` (N, 3), ``segments`` (N, K) and ``weights``
     (N, K); :meth:`apply` then moves the points for each frame. Rigid points (one segment of
     weight 1) move by their segment's transform exactly.
     """
@@ -123,8 +128,11 @@ class SkinningPlan:
     def apply(self, transforms: SegmentTransforms, method: str = "lbs", out: np.ndarray | None = None) -> np.ndarray:
         """Skinned positions for this frame's ``transforms``, written into the plan's rows of
         ``out`` (a new (n_rows, 3) array if not given; other rows are left as they are)."""
+        if method not in BLENDS:
+            raise UnknownNameError("skinning method", method, tuple(BLENDS))
         rot, trans = transforms.rotations, transforms.translations_mm
         out = np.empty((self.n, 3)) if out is None else out
+        real, dual = dual_quaternions(transforms) if method == "dqs" else (None, None)  # once per frame, for every group
         for g in self.groups:
             if len(g.segments) == 1:
                 s = g.segments[0]
@@ -132,6 +140,9 @@ class SkinningPlan:
             elif method == "lbs":
                 out[g.index] = sum(g.w[:, [k]] * (g.points @ rot[s].T + trans[s]) for k, s in enumerate(g.segments))
             else:
-                blended = np.broadcast_to(np.array(g.segments), (len(g.index), len(g.segments)))
-                out[g.index] = BLENDS[method](g.points, blended, g.w, transforms)
+                # as :func:`dqs`, whose per-point gathers are one (k, K) @ (K, 4) product here:
+                # a group's points blend the same segments, so the hemisphere flips are the group's
+                segments = list(g.segments)
+                sign = np.where(real[segments] @ real[segments[0]] < 0, -1.0, 1.0)[:, None]
+                out[g.index] = _dq_move(g.points, g.w @ (sign * real[segments]), g.w @ (sign * dual[segments]))
         return out
