@@ -15,6 +15,8 @@ import numpy as np
 
 _SQRT2 = np.sqrt(2.0)
 _TINY = np.finfo(np.float64).tiny
+#: (o, i, j) per face opposite corner 0..3: its outward normal is (p_i - p_o) x (p_j - p_o)
+_NORMAL_CORNERS = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]], dtype=np.int64)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -128,3 +130,119 @@ def within_sphere(points: np.ndarray, centre: np.ndarray, radius: float) -> np.n
             out[n] = k
             n += 1
     return out[:n].copy()
+
+
+@numba.njit(cache=True, nogil=True)
+def face_keys(tets: np.ndarray, n_nodes: int, faces: np.ndarray) -> np.ndarray:  # pragma: no cover - compiled
+    """(4M,) int64 key of face ``4 t + f`` of tet ``t`` of ``tets`` (M, 4), whose corners are
+    ``faces[f]`` ((4, 3) corner numbers): its node indices sorted, ``(a n + b) n + c`` (equal
+    for the same three nodes in any order; ``n_nodes ** 3`` must fit an int64)."""
+    m = tets.shape[0]
+    keys = np.empty(4 * m, np.int64)
+    for t in range(m):
+        for f in range(4):
+            a, b, c = tets[t, faces[f, 0]], tets[t, faces[f, 1]], tets[t, faces[f, 2]]
+            if a > b:
+                a, b = b, a
+            if b > c:
+                b, c = c, b
+            if a > b:
+                a, b = b, a
+            keys[4 * t + f] = (a * n_nodes + b) * n_nodes + c
+    return keys
+
+
+@numba.njit(cache=True, nogil=True)
+def run_lengths(keys: np.ndarray, order: np.ndarray) -> np.ndarray:  # pragma: no cover - compiled
+    """(K,) for each of ``keys`` (K,), how many keys equal it (``order``: an argsort of ``keys``)."""
+    k = keys.size
+    counts = np.empty(k, np.int64)
+    start = 0
+    for q in range(1, k + 1):
+        if q == k or keys[order[q]] != keys[order[start]]:
+            for r in range(start, q):
+                counts[order[r]] = q - start
+            start = q
+    return counts
+
+
+@numba.njit(cache=True, nogil=True)
+def polyline_distance(points: np.ndarray, line: np.ndarray, distance: np.ndarray, arc: np.ndarray) -> None:  # pragma: no cover - compiled
+    """For each point (K, 3): ``distance[k]``, its distance from the polyline ``line`` (L, 3),
+    and ``arc[k]``, the arc length along the line of the closest point (the first segment's
+    on a tie)."""
+    for k in range(points.shape[0]):
+        best, where, start = np.inf, 0.0, 0.0
+        for s in range(line.shape[0] - 1):
+            dx, dy, dz = line[s + 1, 0] - line[s, 0], line[s + 1, 1] - line[s, 1], line[s + 1, 2] - line[s, 2]
+            length2 = dx * dx + dy * dy + dz * dz
+            length = np.sqrt(length2)
+            px, py, pz = points[k, 0] - line[s, 0], points[k, 1] - line[s, 1], points[k, 2] - line[s, 2]
+            t = min(max((px * dx + py * dy + pz * dz) / length2, 0.0), 1.0)
+            ex, ey, ez = px - t * dx, py - t * dy, pz - t * dz
+            d = np.sqrt(ex * ex + ey * ey + ez * ez)
+            if d < best:
+                best, where = d, start + t * length
+            start += length
+        distance[k] = best
+        arc[k] = where
+
+
+@numba.njit(cache=True, nogil=True)
+def mean_edge_lengths(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:  # pragma: no cover - compiled
+    """(N,) for each node of ``nodes`` (N, 3), the mean over the tets of ``tets`` (M, 4) around
+    it of their mean edge length (0 for a node in none)."""
+    total = np.zeros(nodes.shape[0])
+    count = np.zeros(nodes.shape[0], np.int64)
+    for t in range(tets.shape[0]):
+        mean = 0.0
+        for i in range(3):
+            for j in range(i + 1, 4):
+                a, b = tets[t, i], tets[t, j]
+                dx, dy, dz = nodes[a, 0] - nodes[b, 0], nodes[a, 1] - nodes[b, 1], nodes[a, 2] - nodes[b, 2]
+                mean += np.sqrt(dx * dx + dy * dy + dz * dz)
+        mean /= 6.0
+        for i in range(4):
+            total[tets[t, i]] += mean
+            count[tets[t, i]] += 1
+    for n in range(nodes.shape[0]):
+        total[n] = total[n] / count[n] if count[n] else 0.0
+    return total
+
+
+@numba.njit(cache=True, nogil=True)
+def min_max_dihedrals(nodes: np.ndarray, tets: np.ndarray, which: np.ndarray, opposite: np.ndarray, smallest: np.ndarray,
+                      largest: np.ndarray) -> None:  # pragma: no cover - compiled
+    """For each k, element ``t = which[k]`` of ``tets`` (M, 4) on ``nodes`` (N, 3): its smallest
+    and largest dihedral angle (rad), ``pi`` minus the angle between the outward normals of the
+    faces opposite corners ``opposite[e]`` ((6, 2)) at each edge e; 0 and pi if a face has no
+    area (as :func:`iavca.quality.min_max_dihedral`)."""
+    normal, p = np.empty((4, 3)), np.empty((4, 3))
+    for k in range(which.size):
+        t = which[k]
+        for i in range(4):
+            for a in range(3):
+                p[i, a] = nodes[tets[t, i], a]
+        # outward normals (positive orientation) of the faces opposite corners 0..3: (u x v)
+        for f in range(4):
+            o, i, j = _NORMAL_CORNERS[f, 0], _NORMAL_CORNERS[f, 1], _NORMAL_CORNERS[f, 2]
+            ux, uy, uz = p[i, 0] - p[o, 0], p[i, 1] - p[o, 1], p[i, 2] - p[o, 2]
+            vx, vy, vz = p[j, 0] - p[o, 0], p[j, 1] - p[o, 1], p[j, 2] - p[o, 2]
+            normal[f, 0], normal[f, 1], normal[f, 2] = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+        flat = False
+        for f in range(4):
+            if normal[f, 0] ** 2 + normal[f, 1] ** 2 + normal[f, 2] ** 2 == 0.0:
+                flat = True
+        if flat:
+            smallest[k], largest[k] = 0.0, np.pi
+            continue
+        low, high = np.inf, -np.inf
+        for e in range(6):
+            a, b = opposite[e, 0], opposite[e, 1]
+            cx = normal[a, 1] * normal[b, 2] - normal[a, 2] * normal[b, 1]
+            cy = normal[a, 2] * normal[b, 0] - normal[a, 0] * normal[b, 2]
+            cz = normal[a, 0] * normal[b, 1] - normal[a, 1] * normal[b, 0]
+            dot = normal[a, 0] * normal[b, 0] + normal[a, 1] * normal[b, 1] + normal[a, 2] * normal[b, 2]
+            angle = np.pi - np.arctan2(np.sqrt(cx * cx + cy * cy + cz * cz), dot)
+            low, high = min(low, angle), max(high, angle)
+        smallest[k], largest[k] = low, high

@@ -365,25 +365,26 @@ class FEModel:
         return Adjacency(indptr, indices)
 
     @cached_property
-    def face_counts(self) -> tuple[np.ndarray, np.ndarray]:
-        """(faces (4M, 3) outward-oriented, count (4M,) of tets sharing each face)."""
-        faces = self.tets[:, TET_FACES].reshape(-1, 3)
-        key = np.sort(faces, axis=1)
+    def face_counts(self) -> np.ndarray:
+        """(4M,) how many tets share face ``4 t + f`` (tet ``t``'s face ``TET_FACES[f]``)."""
+        from .kernels import face_keys, run_lengths
+
         n = np.int64(max(self.n_nodes, 1))
-        if n < 2**21:
-            code = (key[:, 0] * n + key[:, 1]) * n + key[:, 2]
-            _, inverse, counts = np.unique(code, return_inverse=True, return_counts=True)
-        else:
-            _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-        return faces, counts[inverse.ravel()]
+        if n >= 2**21:  # a face's three node indices do not fit one int64 key
+            faces = np.sort(self.tets[:, TET_FACES].reshape(-1, 3), axis=1)
+            _, inverse, counts = np.unique(faces, axis=0, return_inverse=True, return_counts=True)
+            return counts[inverse.ravel()]
+        keys = face_keys(np.ascontiguousarray(self.tets, dtype=np.int64), n, TET_FACES)
+        return run_lengths(keys, np.argsort(keys))
 
     @cached_property
     def boundary_faces(self) -> np.ndarray:
         """(K, 3) int64 boundary (skin) triangles, 0-based, outward normals for positive tets."""
-        faces, count = self.face_counts
-        out = np.ascontiguousarray(faces[count == 1])
+        count = self.face_counts
         if np.any(count > 2):
             log.warning("%d faces are shared by more than two tetrahedra (non-manifold mesh)", int(np.sum(count > 2)))
+        once = np.flatnonzero(count == 1)
+        out = np.ascontiguousarray(self.tets[(once // 4)[:, None], TET_FACES[once % 4]], dtype=np.int64)
         out.flags.writeable = False
         return out
 

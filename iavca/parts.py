@@ -46,20 +46,13 @@ def _unit(v: np.ndarray) -> np.ndarray:
 
 
 def _polyline_distance(points: np.ndarray, line: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(distance (K,), arc position (K,)) of each point from/along the polyline ``line``."""
-    best = np.full(len(points), np.inf)
-    arc = np.zeros(len(points))
-    start = 0.0
-    for a, b in zip(line[:-1], line[1:]):
-        d = b - a
-        length = float(np.linalg.norm(d))
-        t = np.clip((points - a) @ d / (length**2), 0.0, 1.0)
-        dist = np.linalg.norm(points - (a + t[:, None] * d), axis=1)
-        closer = dist < best
-        best[closer] = dist[closer]
-        arc[closer] = start + t[closer] * length
-        start += length
-    return best, arc
+    """(distance (K,), arc position (K,)) of each point (K, 3) from/along the polyline ``line``
+    (L, 3) (:func:`iavca.kernels.polyline_distance`)."""
+    from .kernels import polyline_distance
+
+    distance, arc = np.empty(len(points)), np.empty(len(points))
+    polyline_distance(np.ascontiguousarray(points, dtype=np.float64), np.ascontiguousarray(line, dtype=np.float64), distance, arc)
+    return distance, arc
 
 
 @dataclass(frozen=True, eq=False)
@@ -240,7 +233,7 @@ def segment(model: FEModel, joints_mm: dict[str, np.ndarray], *, rules_table: di
             raise InputError("parts carried by correspondence need a model with the same elements and labels", field="like",
                              expected=f"{len(element_part)} elements, parts {len(names)}", actual=f"{len(like.element_part)} elements, {len(like.names)} parts")
         element_part, element_region = np.array(like.element_part, np.int64), np.array(like.element_region, np.int64)
-    seg = _segmentation(model, element_part, element_region, names, table, regions, is_bone_element, trunk_line, at, weights)
+    seg = _segmentation(model, element_part, element_region, names, table, regions, is_bone_element, trunk_line, at, weights, centroids)
     log.info("re-segmentation: %d parts, %d transition regions", len(names), len(regions))
     return Parts(element_part.astype(np.int32), tuple(names), MappingProxyType(kind), seg, element_region.astype(np.int32))
 
@@ -253,46 +246,51 @@ def _part_bodies(table: dict) -> dict[str, str]:
     return out
 
 
-def _spine_body(points: np.ndarray, table: dict, trunk_line: np.ndarray, at: dict) -> np.ndarray:
-    """Body name of each point by its arc position along the spine."""
-    spine = table["spine"]
+def _spine_level(points: np.ndarray, table: dict, trunk_line: np.ndarray, at: dict) -> np.ndarray:
+    """(K,) index into ``[below, *bodies, above]`` of ``[spine]`` of the body each point follows,
+    by its arc position along the spine (0 below the first level)."""
     _, arc = _polyline_distance(points, trunk_line)
-    edges = np.array([at[j] for j in spine["levels"]])
-    k = np.searchsorted(edges, arc, side="right")  # 0 below the first level
-    bodies = [spine["below"], *spine["bodies"], spine["above"]]
-    return np.array(bodies, dtype=object)[k]
+    edges = np.array([at[j] for j in table["spine"]["levels"]])
+    return np.searchsorted(edges, arc, side="right")
 
 
-def _segmentation(model, element_part, element_region, names, table, regions, is_bone_element, trunk_line, at, weights: bool) -> Segmentation:
+def _segmentation(model, element_part, element_region, names, table, regions, is_bone_element, trunk_line, at, weights: bool,
+                  centroids: np.ndarray) -> Segmentation:
     bodies = _part_bodies(table)
-    # the body each element follows: its part's, the spine by height, a region its parent's
-    element_body = np.empty(model.n_elements, dtype=object)
-    centroids = model.nodes_mm[model.tets].mean(axis=1)
+    spine = table["spine"]
+    chain = [spine["below"], *spine["bodies"], spine["above"]]
+    # the body each element follows (index into body_names, -1 for none: a transition
+    # region's elements, whose nodes follow the region): its part's, or the spine's by height
+    body_names = list(dict.fromkeys([*(b for b in bodies.values() if b != "spine"), *chain]))
+    body_id = {b: k for k, b in enumerate(body_names)}
+    element_body = np.full(model.n_elements, -1, np.int64)
     for p, name in enumerate(names):
-        mask = element_part == p
-        if name not in bodies:  # a transition region: its nodes follow the region
+        if name not in bodies:
             continue
-        body = bodies[name]
-        element_body[mask] = _spine_body(centroids[mask], table, trunk_line, at) if body == "spine" else body
-    segments = sorted({b for b in element_body if b is not None} | {r.parent for r in regions} | {r.child for r in regions})
+        mask = element_part == p
+        if bodies[name] == "spine":
+            element_body[mask] = np.array([body_id[b] for b in chain])[_spine_level(centroids[mask], table, trunk_line, at)]
+        else:
+            element_body[mask] = body_id[bodies[name]]
+    used = {body_names[k] for k in np.unique(element_body[element_body >= 0]).tolist()}
+    segments = sorted(used | {r.parent for r in regions} | {r.child for r in regions})
     seg_index = {b: k for k, b in enumerate(segments)}
+    segment_of_body = np.array([seg_index.get(b, -1) for b in body_names], np.int64)
     node_is_bone = np.zeros(model.n_nodes, bool)
     node_is_bone[np.unique(model.tets[is_bone_element])] = True
     node_segment = np.full(model.n_nodes, -1, np.int64)
     node_region = np.full(model.n_nodes, -1, np.int64)
     # soft nodes first, then region nodes, bone nodes last (a node shared by bone and soft
     # tissue is a bone node)
-    soft_el = np.flatnonzero(~is_bone_element & np.array([b is not None for b in element_body]))
-    flat = model.tets[soft_el].ravel()
-    node_segment[flat] = np.repeat([seg_index[b] for b in element_body[soft_el]], 4)
+    soft_el = np.flatnonzero(~is_bone_element & (element_body >= 0))
+    node_segment[model.tets[soft_el].ravel()] = np.repeat(segment_of_body[element_body[soft_el]], 4)
     # region nodes: the soft nodes of the elements in a region's band
     for k, r in enumerate(regions):
         nodes = np.unique(model.tets[element_region == k])
         node_region[nodes] = k
         node_segment[nodes] = seg_index[r.parent]
     bone_el = np.flatnonzero(is_bone_element)
-    flat = model.tets[bone_el].ravel()
-    node_segment[flat] = np.repeat([seg_index[b] for b in element_body[bone_el]], 4)
+    node_segment[model.tets[bone_el].ravel()] = np.repeat(segment_of_body[element_body[bone_el]], 4)
     node_region[node_is_bone] = -1
     if np.any(node_segment < 0):
         raise InputError("nodes without a body after re-segmentation", field="nodes", expected="every node used by an element",

@@ -316,7 +316,7 @@ class PoseAssessor:
         best = float(self.rest_shapes.min_dihedral[unchanged].min()) if unchanged.any() else np.pi / 2
         candidates = changed[sj[changed] <= np.sqrt(2.0) * np.sin(min(best, np.pi / 2))]
         if candidates.size:
-            best = min(best, float(min_max_dihedral(deformed_mm, self.rest.tets[candidates])[0].min()))
+            best = min(best, float(min_max_dihedral(deformed_mm, self._tets, candidates)[0].min()))
         return best
 
 

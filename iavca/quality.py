@@ -72,9 +72,7 @@ def volumes_and_scaled_jacobians(nodes: np.ndarray, tets: np.ndarray, which: np.
     (:func:`iavca.kernels.volumes_and_sj`)."""
     from .kernels import volumes_and_sj
 
-    nodes = np.ascontiguousarray(nodes, dtype=np.float64)
-    tets = np.ascontiguousarray(tets, dtype=np.int64).reshape(-1, 4)
-    which = np.arange(len(tets)) if which is None else np.ascontiguousarray(which, dtype=np.int64).ravel()
+    nodes, tets, which = _compiled_inputs(nodes, tets, which)
     volumes, sj = np.empty(which.size), np.empty(which.size)
     bad = volumes_and_sj(nodes, tets, which, volumes, sj)
     if bad >= 0:
@@ -97,6 +95,14 @@ def _sj_from_corners(p: np.ndarray, *, with_volumes: bool = False):
     ok = length > np.finfo(np.float64).tiny
     out[ok] = np.sqrt(2.0) * jac[ok] / length[ok]
     return (jac / 6.0, out) if with_volumes else out  # jac = det(p1 - p0, p2 - p0, p3 - p0) = 6 V
+
+
+def _compiled_inputs(nodes, tets, which) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``nodes`` (N, 3) float64, ``tets`` (M, 4) int64 and ``which`` (K,) int64 (default all
+    elements), contiguous, as the compiled loops take them."""
+    tets = np.ascontiguousarray(tets, dtype=np.int64).reshape(-1, 4)
+    which = np.arange(len(tets)) if which is None else np.ascontiguousarray(which, dtype=np.int64).ravel()
+    return np.ascontiguousarray(nodes, dtype=np.float64), tets, which
 
 
 def aspect_ratios(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
@@ -148,17 +154,16 @@ def _dihedrals_from_corners(p: np.ndarray) -> np.ndarray:
     return out
 
 
-def min_max_dihedral(nodes: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """((M,) minimum, (M,) maximum) dihedral angle of each tet, radians."""
-    d = dihedral_angles(nodes, tets)
-    return _nan_min_max(d)
+def min_max_dihedral(nodes: np.ndarray, tets: np.ndarray, which: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """((M,) minimum, (M,) maximum) dihedral angle of each tet, radians (0 and pi if a face
+    has no area); of the elements ``which`` (K,) indices only, if given (compiled:
+    :func:`iavca.kernels.min_max_dihedrals`)."""
+    from .kernels import min_max_dihedrals
 
-
-def _nan_min_max(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    bad = np.isnan(d).any(axis=1)
-    dmin = np.where(bad, 0.0, np.min(np.where(np.isnan(d), 0.0, d), axis=1))
-    dmax = np.where(bad, np.pi, np.max(np.where(np.isnan(d), np.pi, d), axis=1))
-    return dmin, dmax
+    nodes, tets, which = _compiled_inputs(nodes, tets, which)
+    smallest, largest = np.empty(which.size), np.empty(which.size)
+    min_max_dihedrals(nodes, tets, which, _EDGE_OPPOSITE_CORNERS, smallest, largest)
+    return smallest, largest
 
 
 # ---------------------------------------------------------------------------- report
@@ -261,9 +266,8 @@ def inverted_elements(volumes_mm3: np.ndarray, sj: np.ndarray) -> np.ndarray:
 
 
 def element_shapes(nodes: np.ndarray, tets: np.ndarray) -> ElementShapes:
-    """The :class:`ElementShapes` of ``tets`` over ``nodes``, from one gather of the corners."""
-    dmin, dmax = _nan_min_max(_dihedrals_from_corners(corners(nodes, tets)))
-    return ElementShapes(*volumes_and_scaled_jacobians(nodes, tets), dmin, dmax)
+    """The :class:`ElementShapes` of ``tets`` over ``nodes`` (two compiled passes)."""
+    return ElementShapes(*volumes_and_scaled_jacobians(nodes, tets), *min_max_dihedral(nodes, tets))
 
 
 def assess(model: FEModel, *, sj_threshold: float = SJ_THRESHOLD) -> QualityReport:

@@ -108,13 +108,11 @@ def interface_normals(model: FEModel, *, max_angle_deg: float = 35.0, materials:
 
 
 def mean_edge_lengths(model: FEModel) -> np.ndarray:
-    """(N,) mean length of the edges of the elements around each node (mm)."""
-    p = model.nodes_mm[model.tets]
-    pairs = [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)]
-    per_tet = np.mean([np.linalg.norm(p[:, a] - p[:, b], axis=1) for a, b in pairs], axis=0)
-    total = np.bincount(model.tets.ravel(), weights=np.repeat(per_tet, 4), minlength=model.n_nodes)
-    count = np.bincount(model.tets.ravel(), minlength=model.n_nodes)
-    return total / np.maximum(count, 1)
+    """(N,) mean over the elements around each node of their mean edge length (mm; 0 for a
+    node in none), :func:`iavca.kernels.mean_edge_lengths`."""
+    from .kernels import mean_edge_lengths as compiled
+
+    return compiled(np.ascontiguousarray(model.nodes_mm, dtype=np.float64), np.ascontiguousarray(model.tets, dtype=np.int64))
 
 
 def _star_min(nodes: np.ndarray, tets: np.ndarray, pair_node: np.ndarray, pair_tet: np.ndarray, position: np.ndarray) -> np.ndarray:

@@ -91,3 +91,39 @@ def test_skinning_plan_blends_as_the_per_point_functions():
     assert np.allclose(plan.apply(tr, "lbs"), lbs(points, segments, weights, tr), atol=1e-9)
     with pytest.raises(UnknownNameError, match="skinning method"):
         plan.apply(tr, "slerp")
+
+
+def test_compiled_min_max_dihedral_matches_the_six_angles():
+    nodes, tets = _corner_tets(500)
+    d = quality.dihedral_angles(nodes, tets)
+    smallest, largest = quality.min_max_dihedral(nodes, tets)
+    ok = ~np.isnan(d).any(axis=1)
+    assert np.allclose(smallest[ok], d[ok].min(axis=1), atol=1e-12) and np.allclose(largest[ok], d[ok].max(axis=1), atol=1e-12)
+    assert smallest[0] == 0.0 and largest[0] == np.pi  # the collapsed tet
+    sub = quality.min_max_dihedral(nodes, tets, [3, 2])
+    assert np.array_equal(sub[0], smallest[[3, 2]])
+
+
+def test_polyline_distance_and_arc():
+    from iavca.parts import _polyline_distance
+
+    line = np.array([[0.0, 0, 0], [10, 0, 0], [10, 10, 0]])
+    points = np.array([[5.0, 3, 0], [12, 5, 0], [-4, 3, 0], [10, 20, 4], [7, 1, 0]])
+    distance, arc = _polyline_distance(points, line)
+    assert np.allclose(distance, [3, 2, 5, np.hypot(10, 4), 1]) and np.allclose(arc, [5, 15, 0, 20, 7])
+
+
+def test_mean_edge_lengths_and_face_counts():
+    from conftest import make_model
+
+    from iavca.model import TET_FACES
+    from iavca.smoothing import mean_edge_lengths
+
+    model = make_model()
+    p = model.nodes_mm[model.tets]
+    per_tet = np.mean([np.linalg.norm(p[:, a] - p[:, b], axis=1) for a in range(4) for b in range(a + 1, 4)], axis=0)
+    expected = np.bincount(model.tets.ravel(), np.repeat(per_tet, 4), model.n_nodes) / np.bincount(model.tets.ravel(), minlength=model.n_nodes)
+    assert np.allclose(mean_edge_lengths(model), expected, rtol=1e-12)
+    faces = np.sort(model.tets[:, TET_FACES].reshape(-1, 3), axis=1)
+    _, inverse, counts = np.unique(faces, axis=0, return_inverse=True, return_counts=True)
+    assert np.array_equal(model.face_counts, counts[inverse.ravel()]) and set(model.face_counts.tolist()) == {1, 2}
