@@ -15,7 +15,6 @@ import time
 from pathlib import Path
 
 from iavca.cli import main as iavca_main
-from iavca.interleave import usable_cpus
 from iavca.skeleton.motion import read_motion
 
 
@@ -24,7 +23,7 @@ def main() -> None:
     ap.add_argument("--preset", default="male_average")
     ap.add_argument("--frames", type=int, default=100)
     ap.add_argument("--resolution", default="standard")
-    ap.add_argument("--workers", type=int, help="worker processes (default: iavca repose's, the usable CPUs)")
+    ap.add_argument("--workers", type=int, default=1, help="worker processes (default 1, as iavca repose)")
     args = ap.parse_args()
     walking = Path(__file__).resolve().parents[1] / "skeletons" / "poses" / "walking.mot"
     span = float(read_motion(walking).times_s[-1])
@@ -33,13 +32,13 @@ def main() -> None:
         out = Path(tmp) / "motion"
         start = time.perf_counter()
         code = iavca_main(["-q", "repose", f"preset:{args.preset}", "--resolution", args.resolution, "--motion", str(walking), "--rate", f"{rate:.9g}",
-                           "-o", str(out), *(["--workers", str(args.workers)] if args.workers else [])])
+                           "-o", str(out), "--workers", str(args.workers)])
         total = time.perf_counter() - start
         records = json.loads((out / "quality.json").read_text())["records"]
         size_mb = sum(p.stat().st_size for p in out.iterdir()) / 1e6
     seconds = [r["seconds"] for r in records]
     print(f"{args.preset} ({args.resolution}), walking resampled to {len(records)} frames at {rate:.1f} Hz; exit status {code}")
-    workers = args.workers or usable_cpus()
+    workers = args.workers
     print(f"end to end {total:.1f} s (target 15 s for 100 frames) on {workers} worker process(es); frames {sum(seconds):.1f} s of compute "
           f"(summed over the workers): first {seconds[0]:.2f} s, median {statistics.median(seconds):.2f} s, max {max(seconds):.2f} s")
     print(f"inverted after the gate: max {max(r['n_inverted'] for r in records)} (before: {min(r['inverted_before_repair'] for r in records)}-"

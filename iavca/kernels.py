@@ -246,3 +246,72 @@ def min_max_dihedrals(nodes: np.ndarray, tets: np.ndarray, which: np.ndarray, op
             angle = np.pi - np.arctan2(np.sqrt(cx * cx + cy * cy + cz * cz), dot)
             low, high = min(low, angle), max(high, angle)
         smallest[k], largest[k] = low, high
+
+
+@numba.njit(cache=True, nogil=True)
+def blend_linear(points: np.ndarray, segments: np.ndarray, weights: np.ndarray, rotations: np.ndarray, translations: np.ndarray, rows: np.ndarray,
+                 out: np.ndarray) -> None:  # pragma: no cover - compiled
+    """Linear blend skinning: ``out[rows[k]] = sum_j weights[k, j] (R_s p + t_s)``, ``s =
+    segments[k, j]``, for points (K, 3), influences (K, J), rotations (S, 3, 3), translations (S, 3)."""
+    for k in range(points.shape[0]):
+        x, y, z = 0.0, 0.0, 0.0
+        for j in range(segments.shape[1]):
+            s, w = segments[k, j], weights[k, j]
+            if w == 0.0:
+                continue
+            for r in range(3):
+                moved = rotations[s, r, 0] * points[k, 0] + rotations[s, r, 1] * points[k, 1] + rotations[s, r, 2] * points[k, 2] + translations[s, r]
+                if r == 0:
+                    x += w * moved
+                elif r == 1:
+                    y += w * moved
+                else:
+                    z += w * moved
+        out[rows[k], 0], out[rows[k], 1], out[rows[k], 2] = x, y, z
+
+
+@numba.njit(cache=True, nogil=True)
+def blend_dual_quaternions(points: np.ndarray, segments: np.ndarray, weights: np.ndarray, real: np.ndarray, dual: np.ndarray, rows: np.ndarray,
+                           out: np.ndarray) -> None:  # pragma: no cover - compiled
+    """Dual-quaternion skinning (Kavan et al. 2008): each point (K, 3) moved by the normalized
+    weighted sum of its influences' unit dual quaternions (real and dual parts (S, 4), (w, x,
+    y, z)), an influence in the other hemisphere of the first one's flipped; into ``out[rows[k]]``."""
+    br, bd = np.empty(4), np.empty(4)
+    for k in range(points.shape[0]):
+        first = segments[k, 0]
+        br[:] = 0.0
+        bd[:] = 0.0
+        for j in range(segments.shape[1]):
+            s, w = segments[k, j], weights[k, j]
+            if w == 0.0:
+                continue
+            dot = real[s, 0] * real[first, 0] + real[s, 1] * real[first, 1] + real[s, 2] * real[first, 2] + real[s, 3] * real[first, 3]
+            if dot < 0.0:
+                w = -w
+            for c in range(4):
+                br[c] += w * real[s, c]
+                bd[c] += w * dual[s, c]
+        norm = np.sqrt(br[0] * br[0] + br[1] * br[1] + br[2] * br[2] + br[3] * br[3])
+        w0, vx, vy, vz = br[0] / norm, br[1] / norm, br[2] / norm, br[3] / norm
+        we, ex, ey, ez = bd[0] / norm, bd[1] / norm, bd[2] / norm, bd[3] / norm
+        px, py, pz = points[k, 0], points[k, 1], points[k, 2]
+        # v x p + w0 p, then v x that: the rotation of p is p + 2 v x (v x p + w0 p)
+        ax, ay, az = vy * pz - vz * py + w0 * px, vz * px - vx * pz + w0 * py, vx * py - vy * px + w0 * pz
+        rx, ry, rz = px + 2.0 * (vy * az - vz * ay), py + 2.0 * (vz * ax - vx * az), pz + 2.0 * (vx * ay - vy * ax)
+        # translation 2 (w0 e - we v + v x e)
+        tx = 2.0 * (w0 * ex - we * vx + vy * ez - vz * ey)
+        ty = 2.0 * (w0 * ey - we * vy + vz * ex - vx * ez)
+        tz = 2.0 * (w0 * ez - we * vz + vx * ey - vy * ex)
+        out[rows[k], 0], out[rows[k], 1], out[rows[k], 2] = rx + tx, ry + ty, rz + tz
+
+
+@numba.njit(cache=True, nogil=True)
+def within_box(points: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:  # pragma: no cover - compiled
+    """(K,) int64 indices, ascending, of the ``points`` (P, 3) with ``low <= p <= high`` ((3,) each)."""
+    out = np.empty(points.shape[0], np.int64)
+    n = 0
+    for k in range(points.shape[0]):
+        if low[0] <= points[k, 0] <= high[0] and low[1] <= points[k, 1] <= high[1] and low[2] <= points[k, 2] <= high[2]:
+            out[n] = k
+            n += 1
+    return out[:n].copy()

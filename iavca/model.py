@@ -146,6 +146,7 @@ _TOPOLOGY_CACHES = (
     "boundary_faces",
     "boundary_nodes",
     "label_ids",
+    "label_index",
     "tissue_groups",
     "tissue_nodes",
 )
@@ -399,6 +400,13 @@ class FEModel:
     def label_ids(self) -> np.ndarray:
         """Sorted labels present on at least one element."""
         out = np.unique(self.labels)
+        out.flags.writeable = False
+        return out
+
+    @cached_property
+    def label_index(self) -> np.ndarray:
+        """(M,) int64 position of each element's label in :attr:`label_ids`."""
+        out = np.searchsorted(self.label_ids, self.labels).astype(np.int64)
         out.flags.writeable = False
         return out
 

@@ -269,7 +269,7 @@ def prepare(model: FEModel, workdir: str | Path, *, deformer: str = DEFAULT_DEFO
     from .skeleton.scale import scale_skeleton
 
     workdir = Path(workdir)
-    _ = (model.node_elements, model.boundary_nodes)  # build the topology caches once: every frame's copy shares them
+    _ = (model.node_elements, model.boundary_nodes, model.label_index)  # build the topology caches once: every frame's copy shares them
     joints = joints_mm if joints_mm is not None else avatar_joints(model)[0]
     parts = parts_for(model, joints)
     rest_deg = estimate_rest_pose(joints)

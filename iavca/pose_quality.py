@@ -85,11 +85,13 @@ class TetLocator:
 
     def contains(self, points: np.ndarray) -> np.ndarray:
         """(K,) bool for ``points`` (K, 3)."""
-        points = np.asarray(points, dtype=np.float64)
+        from .kernels import within_box
+
+        points = np.ascontiguousarray(points, dtype=np.float64)
         inside = np.zeros(len(points), bool)
         if self.empty or not len(points):
             return inside
-        near = np.flatnonzero(np.all((points >= self.low) & (points <= self.high), axis=1))  # only points in the bounding box
+        near = within_box(points, self.low, self.high)  # only points in the bounding box
         strict, touching = self._classify(points[near])
         inside[near] = strict
         on = near[touching & ~strict]  # on a face or edge: nudged both ways
@@ -234,6 +236,8 @@ class PoseAssessor:
         self._node_segment = np.ascontiguousarray(segmentation.node_segment, dtype=np.int64)
         self.soft_tets = ~segmentation.node_is_bone[rest.tets].all(axis=1)
         self.rest_label_volumes = label_volumes(rest)
+        #: a scaled Jacobian that bounds a pose's lowest ones: the rest pose's 2nd percentile
+        self._low_sj = float(np.percentile(self.rest_shapes.scaled_jacobians, 2.0)) if len(rest.tets) else 0.0
 
     def deviations(self, deformed_mm: np.ndarray, transforms: SegmentTransforms, nodes: np.ndarray | None = None) -> np.ndarray:
         """(N,) distance (mm, the largest coordinate difference) of each node from where its own
@@ -291,7 +295,7 @@ class PoseAssessor:
         rigid = deviation <= RIGID_TOL_MM
         v0, v1 = self.rest_shapes.volumes_mm3[self.soft_tets].sum(), vol[self.soft_tets].sum()
         b, a = self.rest_label_volumes, label_volumes(self.rest, vol)
-        sj_min, sj_p1 = np.percentile(sj, [0, 1]) if sj.size else (np.nan, np.nan)
+        sj_min, sj_p1 = low_percentiles(sj, [0.0, 1.0], self._low_sj) if sj.size else (np.nan, np.nan)
         return PoseQuality(
             n_inverted=int(inverted_elements(vol, sj).sum()),
             n_degenerate=int(degenerate_elements(sj).sum()),
@@ -318,6 +322,22 @@ class PoseAssessor:
         if candidates.size:
             best = min(best, float(min_max_dihedral(deformed_mm, self._tets, candidates)[0].min()))
         return best
+
+
+def low_percentiles(values: np.ndarray, percents, bound: float) -> np.ndarray:
+    """``np.percentile(values, percents)`` (linear interpolation) for low ``percents``, found
+    among the values up to ``bound`` only (a sort of a few instead of a partition of all) when
+    enough of them lie there to hold the ranks asked for, else over all values."""
+    values = np.asarray(values, dtype=np.float64).ravel()
+    position = np.asarray(percents, dtype=np.float64) / 100.0 * (values.size - 1)
+    lower = np.floor(position).astype(np.int64)
+    low = values[values <= bound]
+    if low.size < min(int(lower.max()) + 2, values.size) or np.isnan(values).any():
+        return np.percentile(values, percents)
+    low.sort()
+    upper = np.minimum(lower + 1, values.size - 1)
+    a, b, t = low[lower], low[upper], position - lower
+    return np.where(t >= 0.5, b - (b - a) * (1 - t), a + (b - a) * t)  # numpy's own lerp
 
 
 def assess_pose(rest: FEModel, deformed_mm: np.ndarray, segmentation: Segmentation, transforms: SegmentTransforms, *, sj_threshold: float = 0.2

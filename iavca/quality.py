@@ -230,7 +230,7 @@ def label_volumes(model: FEModel, volumes_mm3: np.ndarray | None = None) -> dict
     """Tissue name -> summed signed element volume (mm^3), of ``volumes_mm3`` (M,) if given,
     else the model's own (cached) element volumes."""
     vol = model.volumes_mm3 if volumes_mm3 is None else volumes_mm3
-    per_label = np.bincount(np.searchsorted(model.label_ids, model.labels), weights=vol, minlength=len(model.label_ids))
+    per_label = np.bincount(model.label_index, weights=vol, minlength=len(model.label_ids))
     return {model.label_name(label): float(v) for label, v in zip(model.label_ids.tolist(), per_label)}
 
 

@@ -64,7 +64,6 @@ def _frames(skeleton, args):
 def cmd_repose(args: argparse.Namespace) -> int:
     from rich.progress import Progress
 
-    from .interleave import usable_cpus
     from .io import write_model
     from .io.atomic import write_text_atomic
     from .io.xdmf_series import write_series
@@ -76,7 +75,7 @@ def cmd_repose(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
-    workers = usable_cpus() if args.workers is None else args.workers
+    workers = args.workers
     if workers < 1:
         raise InputError("bad worker count", field="--workers", expected="1 or more", actual=str(workers))
     model = load_avatar(args.avatar, args.resolution)
@@ -141,8 +140,9 @@ def add_parser(sub) -> None:
     p.add_argument("--deformer", default=DEFAULT_DEFORMER, help=f"a registered deformer (iavca plugins); default {DEFAULT_DEFORMER}")
     p.add_argument("--resolution", default="standard", help="for preset:NAME")
     p.add_argument("--osim", type=Path, help="use this skeleton instead of scaling the template")
-    p.add_argument("--workers", type=int, help="processes sharing a motion's frames (default: the usable CPUs); worker w of W takes frames "
-                                               "w, w+W, ..., each repair starting from the frame W before")
+    p.add_argument("--workers", type=int, default=1, help="processes sharing a motion's frames (default 1: the frames are memory-bound, and on "
+                                                          "a 2-core machine two processes ran slower than one); worker w of W takes frames "
+                                                          "w, w+W, ..., each repair starting from the frame W before")
     p.add_argument("--k", action="store_true", help="also write each pose as an LS-DYNA split deck")
     p.add_argument("--no-png", action="store_true", help="no picture of each pose")
     p.add_argument("--strict", action="store_true", help="exit non-zero when a frame keeps inverted elements")

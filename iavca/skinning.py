@@ -82,23 +82,31 @@ BLENDS = {"lbs": lbs, "dqs": dqs}
 @dataclass(frozen=True, eq=False)
 class _Group:
     index: np.ndarray  # (k,) output rows
-    segments: tuple[int, ...]  # the segments blended (one: rigid points)
-    w: np.ndarray  # (k, len(segments)) their weights
+    segment: int  # the one segment the points follow
+    points: np.ndarray  # (k, 3) rest positions
+
+
+@dataclass(frozen=True, eq=False)
+class _Blended:
+    index: np.ndarray  # (k,) output rows
+    segments: np.ndarray  # (k, J) the segments each point blends, the lowest first (weight 0 pads)
+    w: np.ndarray  # (k, J) their weights
     points: np.ndarray  # (k, 3) rest positions
 
 
 @dataclass(frozen=True, eq=False)
 class SkinningPlan:
-    """Points grouped by the set of segments they blend, so that a frame costs one small
-    matrix product per segment of a group instead of a gather of one matrix per point.
+    """Points sorted for skinning: those that follow one segment rigidly grouped by segment
+    (one matrix product each, exactly the segment's transform), the others blended by one
+    compiled loop (:mod:`iavca.kernels`) over their influences.
 
     Build it once (:meth:`build`) from rest ``points`` (N, 3), ``segments`` (N, K) and ``weights``
-    (N, K); :meth:`apply` then moves the points for each frame. Rigid points (one segment of
-    weight 1) move by their segment's transform exactly.
+    (N, K); :meth:`apply` then moves the points for each frame.
     """
 
     n: int
     groups: tuple[_Group, ...]
+    blended: _Blended
 
     @classmethod
     def build(cls, points: np.ndarray, segments: np.ndarray, weights: np.ndarray, *, rows: np.ndarray | None = None, n_rows: int | None = None) -> SkinningPlan:
@@ -107,7 +115,7 @@ class SkinningPlan:
         points = np.asarray(points, dtype=np.float64)
         segments = np.asarray(segments, dtype=np.int64)
         weights = np.asarray(weights, dtype=np.float64)
-        rows = np.arange(len(points)) if rows is None else np.asarray(rows)
+        rows = np.arange(len(points)) if rows is None else np.asarray(rows, dtype=np.int64)
         # an influence of weight 0 is dropped; the same segment twice is one influence
         keyed = np.where(weights > 0, segments, -1)
         keyed = np.sort(keyed, axis=1)
@@ -117,32 +125,44 @@ class SkinningPlan:
         inverse = inverse.ravel()
         order = np.argsort(inverse, kind="stable")
         bounds = np.searchsorted(inverse[order], np.arange(len(groups_keys) + 1))
-        groups = []
+        width = max([1] + [int(np.count_nonzero(np.array(key) >= 0)) for key in groups_keys.tolist()])
+        groups, blended = [], []
         for k, key in enumerate(groups_keys.tolist()):
             idx = order[bounds[k] : bounds[k + 1]]
-            blended = tuple(s for s in key if s >= 0)
-            w = np.stack([np.where(segments[idx] == s, weights[idx], 0.0).sum(axis=1) for s in blended], axis=1)
-            groups.append(_Group(rows[idx], blended, w, points[idx].copy()))
-        return cls(len(points) if n_rows is None else n_rows, tuple(groups))
+            influences = [s for s in key if s >= 0]
+            if len(influences) == 1:
+                groups.append(_Group(rows[idx], influences[0], points[idx].copy()))
+                continue
+            w = np.zeros((len(idx), width))
+            w[:, : len(influences)] = np.stack([np.where(segments[idx] == s, weights[idx], 0.0).sum(axis=1) for s in influences], axis=1)
+            padded = np.full((len(idx), width), influences[0], np.int64)
+            padded[:, : len(influences)] = influences
+            blended.append((rows[idx], padded, w, points[idx]))
+        parts = [np.concatenate([b[i] for b in blended]) if blended else np.zeros((0,) + shape) for i, shape in enumerate([(), (width,), (width,), (3,)])]
+        index, seg, w, pts = parts
+        return cls(len(points) if n_rows is None else n_rows, tuple(groups),
+                   _Blended(index.astype(np.int64), seg.astype(np.int64), w.astype(np.float64), np.ascontiguousarray(pts, dtype=np.float64)))
 
     def apply(self, transforms: SegmentTransforms, method: str = "lbs", out: np.ndarray | None = None) -> np.ndarray:
         """Skinned positions for this frame's ``transforms``, written into the plan's rows of
-        ``out`` (a new (n_rows, 3) array if not given; other rows are left as they are)."""
+        ``out`` (a new (n_rows, 3) array if not given; other rows are left as they are):
+        ``method`` "lbs" as :func:`lbs`, "dqs" as :func:`dqs`."""
+        from .kernels import blend_dual_quaternions, blend_linear
+
         if method not in BLENDS:
             raise UnknownNameError("skinning method", method, tuple(BLENDS))
         rot, trans = transforms.rotations, transforms.translations_mm
         out = np.empty((self.n, 3)) if out is None else out
-        real, dual = dual_quaternions(transforms) if method == "dqs" else (None, None)  # once per frame, for every group
         for g in self.groups:
-            if len(g.segments) == 1:
-                s = g.segments[0]
-                out[g.index] = g.points @ rot[s].T + trans[s]
-            elif method == "lbs":
-                out[g.index] = sum(g.w[:, [k]] * (g.points @ rot[s].T + trans[s]) for k, s in enumerate(g.segments))
+            out[g.index] = g.points @ rot[g.segment].T + trans[g.segment]
+        b = self.blended
+        if len(b.index):
+            target = out if out.flags.c_contiguous and out.dtype == np.float64 else np.empty((self.n, 3))
+            if method == "lbs":
+                blend_linear(b.points, b.segments, b.w, np.ascontiguousarray(rot, dtype=np.float64), np.ascontiguousarray(trans, dtype=np.float64),
+                             b.index, target)
             else:
-                # as :func:`dqs`, whose per-point gathers are one (k, K) @ (K, 4) product here:
-                # a group's points blend the same segments, so the hemisphere flips are the group's
-                segments = list(g.segments)
-                sign = np.where(real[segments] @ real[segments[0]] < 0, -1.0, 1.0)[:, None]
-                out[g.index] = _dq_move(g.points, g.w @ (sign * real[segments]), g.w @ (sign * dual[segments]))
+                blend_dual_quaternions(b.points, b.segments, b.w, *dual_quaternions(transforms), b.index, target)
+            if target is not out:
+                out[b.index] = target[b.index]
         return out

@@ -1,4 +1,4 @@
-"""The compiled per-element loops (iavca.kernels) against the numpy expressions they replace."""
+"""The compiled loops (iavca.kernels) and other fast paths against the numpy expressions they replace."""
 
 from __future__ import annotations
 
@@ -127,3 +127,16 @@ def test_mean_edge_lengths_and_face_counts():
     faces = np.sort(model.tets[:, TET_FACES].reshape(-1, 3), axis=1)
     _, inverse, counts = np.unique(faces, axis=0, return_inverse=True, return_counts=True)
     assert np.array_equal(model.face_counts, counts[inverse.ravel()]) and set(model.face_counts.tolist()) == {1, 2}
+
+
+def test_low_percentiles_equal_numpy_whatever_the_bound():
+    from iavca.pose_quality import low_percentiles
+
+    rng = np.random.default_rng(9)
+    for n in (1, 2, 7, 1000, 20001):
+        values = rng.normal(size=n)
+        for bound in (-10.0, -2.0, 0.0, 10.0):  # too few below it (all values used), or enough
+            for percents in ([0.0, 1.0], [0.5, 2.0, 3.0], [50.0]):
+                assert np.array_equal(low_percentiles(values, percents, bound), np.percentile(values, percents))
+    values[5] = np.nan
+    assert np.isnan(low_percentiles(values, [0.0, 1.0], 0.0)).all()
