@@ -114,57 +114,125 @@ def segment(model: FEModel, joints_mm: dict[str, np.ndarray], *, rules_table: di
                          actual=", ".join(unknown))
     label_kind = {int(l): tissue_kinds[names_of_label[int(l)]] for l in model.label_ids}
     is_bone_element = np.isin(model.labels, [l for l, k in label_kind.items() if k == "bone"])
+    bone_labels = {l: names_of_label[l] for l in model.label_ids.tolist() if label_kind[l] == "bone"}
+    for name in bone_labels.values():
+        if name not in table["bones"]:
+            raise InputError("bone label without a body in parts.toml", field=name, expected="a [bones] entry", actual="none")
+    kind = _part_kinds(table, list(bone_labels.values()))
+    names = list(kind)
+    trunk_line, lines = _axes(joints, table)
+    regions = _regions(joints, table, trunk_line, lines)
     centroids = model.nodes_mm[model.tets].mean(axis=1)
+    if like is None:
+        element_part, element_region = _element_parts(model, joints, table, names, regions, trunk_line, lines, is_bone_element, bone_labels, centroids)
+    else:
+        if like.element_part.shape != (model.n_elements,) or like.names != tuple(names):
+            raise InputError("parts carried by correspondence need a model with the same elements and labels", field="like",
+                             expected=f"{model.n_elements} elements, parts {len(names)}", actual=f"{len(like.element_part)} elements, {len(like.names)} parts")
+        element_part, element_region = np.array(like.element_part, np.int64), np.array(like.element_region, np.int64)
+    level_arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(trunk_line, axis=0), axis=1))])[1:-1]
+    at = dict(zip(table["spine"]["levels"], level_arc))
+    seg = _segmentation(model, element_part, element_region, names, table, regions, is_bone_element, trunk_line, at, weights, centroids)
+    log.info("re-segmentation: %d parts, %d transition regions", len(names), len(regions))
+    return Parts(element_part.astype(np.int32), tuple(names), MappingProxyType(kind), seg, element_region.astype(np.int32))
 
-    names: list[str] = []
-    kind: dict[str, str] = {}
 
-    def index(name: str, what: str) -> int:
-        if name not in names:
-            names.append(name)
-            kind[name] = what
-        return names.index(name)
+def _part_kinds(table: dict, bone_names: list[str]) -> dict[str, str]:
+    """Part name -> "bone", "soft" or "region", in the parts' order: the bone labels present
+    (``bone_names``, in label order), the trunk parts, then per limb its root part, segments
+    and transition regions (the rules' order)."""
+    kind = dict.fromkeys(bone_names, "bone")
+    for pname in table["trunk"]:
+        kind.setdefault(pname, "soft")
+    for limb in table["limbs"].values():
+        kind.setdefault(limb["root"]["part"], "soft")
+        for pname, _body in limb["segments"]:
+            kind.setdefault(pname, "soft")
+        for rname in limb["regions"]:
+            kind.setdefault(rname, "region")
+    return kind
 
+
+def _axes(joints: dict[str, np.ndarray], table: dict) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """(the trunk's polyline (L, 3) mm: mid-hip, the spinal levels, 220 mm beyond the last),
+    {limb group: its polyline through its joints to its tip})."""
+    levels = np.array([joints[j] for j in table["spine"]["levels"]])
+    hips = 0.5 * (joints["hip_l"] + joints["hip_r"])
+    top = levels[-1] + _unit(levels[-1] - levels[-2]) * 220.0
+    lines = {gname: np.vstack([[joints[j] for j in limb["joints"]], [_tip(joints, limb)]]) for gname, limb in table["limbs"].items()}
+    return np.vstack([hips, levels, top]), lines
+
+
+def _level_normals(table: dict, trunk_line: np.ndarray) -> list[np.ndarray]:
+    """The unit normal of each spinal level's plane: the spine's direction there, tilted
+    towards anterior (+z) by the level's ``tilt_deg`` (the head takes the chin)."""
+    spine = table["spine"]
+    tilt = spine.get("tilt_deg", {})
+    out = []
+    for k, name in enumerate(spine["levels"]):
+        axis = _unit(trunk_line[k + 2] - trunk_line[k])
+        t = np.radians(float(tilt.get(name, 0.0)))
+        out.append(_unit(np.cos(t) * axis + np.sin(t) * _unit(np.array([0.0, 0.0, 1.0]) - axis[2] * axis)))
+    return out
+
+
+def _limb_normals(line: np.ndarray) -> list[np.ndarray]:
+    """The unit normal of the plane at each joint of a limb's polyline (L, 3): the first
+    segment's direction at the root, the mean of the two segments' directions after it."""
+    axes = _unit(np.diff(line, axis=0))
+    return [axes[0]] + [_unit(axes[k - 1] + axes[k]) for k in range(1, len(axes))]
+
+
+def _regions(joints: dict[str, np.ndarray], table: dict, trunk_line: np.ndarray, lines: dict[str, np.ndarray]) -> list[TransitionRegion]:
+    """The transition regions, from the joint centres only: a band around each spinal level's
+    plane (half the distance to the next level, at most [spine] half_width_mm) between
+    consecutive spinal bodies, then each limb's bands around its joints (``half_width_mm``)."""
+    spine = table["spine"]
+    levels = trunk_line[1:-1]
+    chain = [spine["below"], *spine["bodies"], spine["above"]]
+    gaps = np.linalg.norm(np.diff(levels, axis=0), axis=1)
+    regions = []
+    for k, (name, normal) in enumerate(zip(spine["levels"], _level_normals(table, trunk_line))):
+        near = min(gaps[k - 1] if k else np.inf, gaps[k] if k < len(gaps) else np.inf)
+        w = float(min(0.5 * near, spine.get("half_width_mm", 40.0)))
+        regions.append(TransitionRegion(f"spine_{name}", chain[k], chain[k + 1], levels[k], normal, -w, w))
+    half = table["half_width_mm"]
+    for gname, limb in table["limbs"].items():
+        normals = _limb_normals(lines[gname])
+        side = gname.split("_")[-1]
+        for k, rname in enumerate(limb["regions"]):
+            w = float(half[rname.split("_")[0]])
+            parent = limb["root"]["body"] if k == 0 else limb["segments"][k - 1][1]
+            regions.append(TransitionRegion(rname if rname.endswith(f"_{side}") else f"{rname}_{side}", parent, limb["segments"][k][1],
+                                            joints[limb["joints"][k]], normals[k], -w, w))
+    return regions
+
+
+def _element_parts(model: FEModel, joints: dict[str, np.ndarray], table: dict, names: list[str], regions: list[TransitionRegion],
+                   trunk_line: np.ndarray, lines: dict[str, np.ndarray], is_bone_element: np.ndarray, bone_labels: dict[int, str],
+                   centroids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """((M,) part index of each element into ``names``, (M,) index of the transition band
+    each element lies in into ``regions``, or -1), by the geometric rules (``bone_labels``:
+    label -> name of the bone tissues, each a part of its own)."""
     element_part = np.full(model.n_elements, -1, np.int64)
-    bone_body = table["bones"]
-    for label in model.label_ids.tolist():
-        name = names_of_label[label]
-        if label_kind[label] == "bone":
-            if name not in bone_body:
-                raise InputError("bone label without a body in parts.toml", field=name, expected="a [bones] entry", actual="none")
-            element_part[model.labels == label] = index(name, "bone")
-
+    for label, name in bone_labels.items():
+        element_part[model.labels == label] = names.index(name)
     # soft tissue: nearest group, then trunk levels or limb segments
     soft = np.flatnonzero(~is_bone_element)
     pts = centroids[soft]
     spine = table["spine"]
-    levels = np.array([joints[j] for j in spine["levels"]])
-    hips = 0.5 * (joints["hip_l"] + joints["hip_r"])
-    top = levels[-1] + _unit(levels[-1] - levels[-2]) * 220.0
-    trunk_line = np.vstack([hips, levels, top])
     groups = table["groups"]
     score = {"trunk": _polyline_distance(pts, trunk_line)[0] / groups["trunk"]["radius_mm"]}
-    lines = {}
-    for gname, limb in table["limbs"].items():
-        lines[gname] = np.vstack([[joints[j] for j in limb["joints"]], [_tip(joints, limb)]])
+    for gname in table["limbs"]:
         score[gname] = _polyline_distance(pts, lines[gname])[0] / groups[gname]["radius_mm"]
     group_names = list(score)
     nearest = np.argmin(np.vstack([score[g] for g in group_names]), axis=0)
 
-    regions: list[TransitionRegion] = []
     element_region = np.full(model.n_elements, -1, np.int64)  # the band each element lies in
-    # trunk: cut by a plane through each spinal level, normal to the spine there (tilted
-    # towards anterior, +z, by the level's `tilt_deg`: the head takes the chin)
+    # trunk: cut by a plane through each spinal level
     in_trunk = nearest == group_names.index("trunk")
-    tilt = spine.get("tilt_deg", {})
-    beyond = {}
-    planes = {}
-    for k, name in enumerate(spine["levels"]):
-        axis = _unit(trunk_line[k + 2] - trunk_line[k])  # the spine's direction at the level
-        t = np.radians(float(tilt.get(name, 0.0)))
-        normal = _unit(np.cos(t) * axis + np.sin(t) * _unit(np.array([0.0, 0.0, 1.0]) - axis[2] * axis))
-        beyond[name] = (pts - levels[k]) @ normal > 0
-        planes[name] = (levels[k], normal)
+    levels = trunk_line[1:-1]
+    beyond = {name: (pts - levels[k]) @ normal > 0 for k, (name, normal) in enumerate(zip(spine["levels"], _level_normals(table, trunk_line)))}
     for pname, rule in table["trunk"].items():
         inside = in_trunk.copy()
         if "between" in rule:
@@ -173,69 +241,49 @@ def segment(model: FEModel, joints_mm: dict[str, np.ndarray], *, rules_table: di
             inside &= beyond[rule["above"]]
         if "below" in rule:
             inside &= ~beyond[rule["below"]]
-        element_part[soft[inside]] = index(pname, "soft")
-    level_arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(trunk_line, axis=0), axis=1))])[1:-1]
-    at = dict(zip(spine["levels"], level_arc))
-    # spinal levels: the trunk blends between consecutive spinal bodies across a band around
-    # each level's plane (half the distance to the next level, at most [spine] half_width_mm);
-    # these regions are secondary to the parts (the elements keep their trunk part)
-    chain = [spine["below"], *spine["bodies"], spine["above"]]
-    gaps = np.linalg.norm(np.diff(levels, axis=0), axis=1)
-    for k, name in enumerate(spine["levels"]):
-        origin, normal = planes[name]
-        near = min(gaps[k - 1] if k else np.inf, gaps[k] if k < len(gaps) else np.inf)
-        w = float(min(0.5 * near, spine.get("half_width_mm", 40.0)))
-        band = in_trunk & (np.abs((pts - origin) @ normal) < w)
-        element_region[soft[band]] = len(regions)
-        regions.append(TransitionRegion(f"spine_{name}", chain[k], chain[k + 1], origin, normal, -w, w))
+        element_part[soft[inside]] = names.index(pname)
+    # spinal levels: the trunk blends between consecutive spinal bodies across each level's
+    # band; these regions are secondary to the parts (the elements keep their trunk part)
+    for k in range(len(spine["levels"])):
+        r = regions[k]
+        band = in_trunk & (np.abs((pts - r.origin_mm) @ r.axis) < r.upper_mm)
+        element_region[soft[band]] = k
     # limbs: segments between joint planes, and transition bands around each joint
     half = table["half_width_mm"]
+    next_region = len(spine["levels"])
     for gname, limb in table["limbs"].items():
         js = [joints[j] for j in limb["joints"]]
-        line = lines[gname]
-        seg_axes = _unit(np.diff(line, axis=0))
+        normals = _limb_normals(lines[gname])
         member = nearest == group_names.index(gname)
         # the root joint's plane decides between limb and trunk near the limb: limb elements
         # before its band go to the trunk part, trunk elements beyond it (a buttock below the
         # gluteal fold, the lateral chest beyond the armpit) to the limb; no rigid seam is left
         # between the two bodies outside the band
         root_w = float(half[limb["regions"][0].split("_")[0]])
-        s_root = (pts - js[0]) @ seg_axes[0]
+        s_root = (pts - js[0]) @ normals[0]
         near_trunk = in_trunk & (score[gname] < ROOT_REACH)
         to_trunk = member & (s_root < -root_w)
         member = (member & ~to_trunk) | (near_trunk & (s_root > root_w))
         in_trunk = (in_trunk & ~member) | to_trunk
-        element_part[soft[to_trunk]] = index(limb["root"]["part"], "soft")
+        element_part[soft[to_trunk]] = names.index(limb["root"]["part"])
         segment_of = np.zeros(len(pts), np.int64)
         for k in range(1, len(js)):
-            normal = _unit(seg_axes[k - 1] + seg_axes[k])
-            segment_of += ((pts - js[k]) @ normal > 0).astype(np.int64)
+            segment_of += ((pts - js[k]) @ normals[k] > 0).astype(np.int64)
         for k, (pname, _body) in enumerate(limb["segments"]):
-            element_part[soft[member & (segment_of == k)]] = index(pname, "soft")
+            element_part[soft[member & (segment_of == k)]] = names.index(pname)
         for k, rname in enumerate(limb["regions"]):
-            normal = seg_axes[0] if k == 0 else _unit(seg_axes[k - 1] + seg_axes[k])
-            w = float(half[rname.split("_")[0]])
-            s = (pts - js[k]) @ normal
-            band = member & (np.abs(s) < w)
+            r = regions[next_region]
+            s = (pts - r.origin_mm) @ r.axis
+            band = member & (np.abs(s) < r.upper_mm)
             if k == 0:  # the root band takes trunk elements on the limb's side too
-                band = (np.abs(s) < w) & (member | (in_trunk & (score[gname] < ROOT_REACH)))
-            element_part[soft[band]] = index(rname, "region")
-            element_region[soft[band]] = len(regions)
-            parent = limb["root"]["body"] if k == 0 else limb["segments"][k - 1][1]
-            child = limb["segments"][k][1]
-            side = gname.split("_")[-1]
-            regions.append(TransitionRegion(rname if rname.endswith(f"_{side}") else f"{rname}_{side}", parent, child, js[k], normal, -w, w))
+                band = (np.abs(s) < r.upper_mm) & (member | (in_trunk & (score[gname] < ROOT_REACH)))
+            element_part[soft[band]] = names.index(rname)
+            element_region[soft[band]] = next_region
+            next_region += 1
     if np.any(element_part < 0):
         bad = int(np.sum(element_part < 0))
         raise InputError(f"{bad} elements got no part (check the joint centres)", field="parts", expected="every element in one part", actual=f"{bad} left")
-    if like is not None:
-        if like.element_part.shape != element_part.shape or like.names != tuple(names):
-            raise InputError("parts carried by correspondence need a model with the same elements and labels", field="like",
-                             expected=f"{len(element_part)} elements, parts {len(names)}", actual=f"{len(like.element_part)} elements, {len(like.names)} parts")
-        element_part, element_region = np.array(like.element_part, np.int64), np.array(like.element_region, np.int64)
-    seg = _segmentation(model, element_part, element_region, names, table, regions, is_bone_element, trunk_line, at, weights, centroids)
-    log.info("re-segmentation: %d parts, %d transition regions", len(names), len(regions))
-    return Parts(element_part.astype(np.int32), tuple(names), MappingProxyType(kind), seg, element_region.astype(np.int32))
+    return element_part, element_region
 
 
 def _part_bodies(table: dict) -> dict[str, str]:
