@@ -236,6 +236,12 @@ class PoseAssessor:
         self._node_segment = np.ascontiguousarray(segmentation.node_segment, dtype=np.int64)
         self.soft_tets = ~segmentation.node_is_bone[rest.tets].all(axis=1)
         self.rest_label_volumes = label_volumes(rest)
+        # what an element keeping its rest shape adds to a pose's figures, summed once
+        rest_vol = self.rest_shapes.volumes_mm3
+        self._rest_soft_mm3 = float(rest_vol[self.soft_tets].sum())
+        self._rest_per_label = np.bincount(rest.label_index, weights=rest_vol, minlength=len(rest.label_ids))
+        self._dihedral_order = np.argsort(self.rest_shapes.min_dihedral, kind="stable")  # the smallest rest angles first
+        self._rest_inverted, self._rest_degenerate = self.rest_shapes.inverted, self.rest_shapes.degenerate
         #: a scaled Jacobian that bounds a pose's lowest ones: the rest pose's 2nd percentile
         self._low_sj = float(np.percentile(self.rest_shapes.scaled_jacobians, 2.0)) if len(rest.tets) else 0.0
 
@@ -293,12 +299,20 @@ class PoseAssessor:
         shapes = self.shapes(deformed_mm, transforms) if shapes is None else shapes
         deviation, changed, vol, sj = shapes.deviation, shapes.changed, shapes.volumes_mm3, shapes.scaled_jacobians
         rigid = deviation <= RIGID_TOL_MM
-        v0, v1 = self.rest_shapes.volumes_mm3[self.soft_tets].sum(), vol[self.soft_tets].sum()
-        b, a = self.rest_label_volumes, label_volumes(self.rest, vol)
+        rest = self.rest_shapes
+        # the unchanged elements keep their rest volumes and shapes: only the changed ones add a difference
+        grown = vol[changed] - rest.volumes_mm3[changed]
+        v0, v1 = self._rest_soft_mm3, self._rest_soft_mm3 + float(grown[self.soft_tets[changed]].sum())
+        per_label = self._rest_per_label + np.bincount(self.rest.label_index[changed], weights=grown, minlength=len(self._rest_per_label))
+        b = self.rest_label_volumes
+        a = {self.rest.label_name(label): float(v) for label, v in zip(self.rest.label_ids.tolist(), per_label)}
+        was_inverted, was_degenerate = self._rest_inverted, self._rest_degenerate
+        inverted = int(was_inverted.sum() - was_inverted[changed].sum() + inverted_elements(vol[changed], sj[changed]).sum())
+        degenerate = int(was_degenerate.sum() - was_degenerate[changed].sum() + degenerate_elements(sj[changed]).sum())
         sj_min, sj_p1 = low_percentiles(sj, [0.0, 1.0], self._low_sj) if sj.size else (np.nan, np.nan)
         return PoseQuality(
-            n_inverted=int(inverted_elements(vol, sj).sum()),
-            n_degenerate=int(degenerate_elements(sj).sum()),
+            n_inverted=inverted,
+            n_degenerate=degenerate,
             scaled_jacobian_min=float(sj_min),
             scaled_jacobian_p1=float(sj_p1),
             share_sj_below_threshold=float(np.count_nonzero(sj < self.sj_threshold) / max(len(sj), 1)),
@@ -315,9 +329,13 @@ class PoseAssessor:
         over the three edge lengths is sin(face angle) sin(face angle) sin(dihedral)), so of
         the changed elements only those with a scaled Jacobian up to sqrt(2) sin(the smallest
         angle elsewhere) can have a smaller one, and only they are measured."""
-        unchanged = np.ones(len(sj), bool)
-        unchanged[changed] = False
-        best = float(self.rest_shapes.min_dihedral[unchanged].min()) if unchanged.any() else np.pi / 2
+        is_changed = np.zeros(len(sj), bool)
+        is_changed[changed] = True
+        head = self._dihedral_order[:4096]  # the first unchanged element in the rest order has the smallest unchanged angle
+        kept = head[~is_changed[head]]
+        if not kept.size:
+            kept = self._dihedral_order[~is_changed[self._dihedral_order]]
+        best = float(self.rest_shapes.min_dihedral[kept[0]]) if kept.size else np.pi / 2
         candidates = changed[sj[changed] <= np.sqrt(2.0) * np.sin(min(best, np.pi / 2))]
         if candidates.size:
             best = min(best, float(min_max_dihedral(deformed_mm, self._tets, candidates)[0].min()))

@@ -235,7 +235,7 @@ def test_bone_test_through_rigid_transforms_equals_the_direct_test(bar):
 
 def test_pose_assessor_reuses_rest_shapes_only_where_nodes_move_rigidly(bar):
     from iavca.pose_quality import PoseAssessor
-    from iavca.quality import element_shapes
+    from iavca.quality import element_shapes, label_volumes
 
     tr = figure9.bend(110)
     seg = bar.segmentation
@@ -252,6 +252,9 @@ def test_pose_assessor_reuses_rest_shapes_only_where_nodes_move_rigidly(bar):
     assert q.min_dihedral_deg == pytest.approx(np.degrees(full.min_dihedral.min()), abs=1e-9)
     soft = ~seg.node_is_bone[bar.model.tets].all(axis=1)
     assert q.soft_volume_change == pytest.approx(full.volumes_mm3[soft].sum() / bar.model.volumes_mm3[soft].sum() - 1, abs=1e-12)
+    after, before = label_volumes(bar.model, full.volumes_mm3), label_volumes(bar.model)
+    assert q.label_volume_change == pytest.approx({k: after[k] / before[k] - 1 for k in before}, abs=1e-12)
+    assert q.n_degenerate == int(full.degenerate.sum())
     # shapes updated after some nodes move (as the repair moves them) equal shapes measured anew
     shapes = assessor.shapes(deformed, tr)
     np.testing.assert_allclose(shapes.volumes_mm3, full.volumes_mm3, atol=1e-9)
