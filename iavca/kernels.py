@@ -315,3 +315,23 @@ def within_box(points: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndar
             out[n] = k
             n += 1
     return out[:n].copy()
+
+
+@numba.njit(cache=True, nogil=True)
+def node_elements(tets: np.ndarray, n_nodes: int) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover - compiled
+    """Node -> element adjacency of ``tets`` (M, 4) as CSR ``(indptr (N + 1,), indices)``: the
+    elements of node ``n`` are ``indices[indptr[n]:indptr[n + 1]]``, ascending (a counting sort)."""
+    indptr = np.zeros(n_nodes + 1, np.int64)
+    for t in range(tets.shape[0]):
+        for c in range(4):
+            indptr[tets[t, c] + 1] += 1
+    for n in range(n_nodes):
+        indptr[n + 1] += indptr[n]
+    fill = indptr[:-1].copy()
+    indices = np.empty(4 * tets.shape[0], np.int64)
+    for t in range(tets.shape[0]):
+        for c in range(4):
+            n = tets[t, c]
+            indices[fill[n]] = t
+            fill[n] += 1
+    return indptr, indices

@@ -356,11 +356,9 @@ class FEModel:
     @cached_property
     def node_elements(self) -> Adjacency:
         """Node -> element adjacency (the report's ``da_nd(i).eln``)."""
-        flat = self.tets.ravel()
-        order = np.argsort(flat, kind="stable")
-        indices = (order // 4).astype(np.int64)
-        indptr = np.zeros(self.n_nodes + 1, np.int64)
-        np.cumsum(np.bincount(flat, minlength=self.n_nodes), out=indptr[1:])
+        from .kernels import node_elements
+
+        indptr, indices = node_elements(np.ascontiguousarray(self.tets, dtype=np.int64), self.n_nodes)
         indices.flags.writeable = False
         indptr.flags.writeable = False
         return Adjacency(indptr, indices)

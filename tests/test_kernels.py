@@ -140,3 +140,13 @@ def test_low_percentiles_equal_numpy_whatever_the_bound():
                 assert np.array_equal(low_percentiles(values, percents, bound), np.percentile(values, percents))
     values[5] = np.nan
     assert np.isnan(low_percentiles(values, [0.0, 1.0], 0.0)).all()
+
+
+def test_node_elements_as_a_stable_sort():
+    from conftest import make_model
+
+    model = make_model()
+    flat = model.tets.ravel()
+    adjacency = model.node_elements
+    assert np.array_equal(adjacency.indices, np.argsort(flat, kind="stable") // 4)
+    assert np.array_equal(adjacency.indptr, np.r_[0, np.cumsum(np.bincount(flat, minlength=model.n_nodes))])

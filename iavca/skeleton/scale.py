@@ -156,19 +156,27 @@ def _centres_mm(skeleton: Skeleton, values: Mapping[str, float], frame: FrameMap
 
 
 def _register(skeleton: Skeleton, values: Mapping[str, float], target_mm: Mapping[str, np.ndarray], frame: FrameMap) -> None:
-    """Move joint parent offsets (parents first) so the rest-pose centres hit the targets."""
+    """Move joint parent offsets (parents first) so the rest-pose centres hit the targets.
+
+    Moving a joint's parent offset by ``e`` (ground) moves its centre and its child body, with
+    everything beyond it, by ``e`` without turning anything, so every correction follows from
+    one forward-kinematics pass: a joint's error is its target less its centre moved by the
+    corrections of the joints before it on its chain."""
     model = skeleton.model
     inv = frame.rotation.T / frame.scale
-    for _ in range(2):  # the second pass only confirms (corrections are exact)
-        for j in skeleton.joints:
-            if j not in target_mm:
-                continue
-            poses = skeleton.forward_kinematics(values)
-            error_m = (target_mm[j] - frame.points(poses.joint_centre(j)[None])[0]) @ inv.T
-            parent = skeleton.joint_parent[j]
-            r_parent = poses.body(parent)[0] if parent != "ground" else np.eye(3)
-            _shift_parent_offset(model, j, error_m, r_parent)
-            skeleton.state = model.initSystem()
+    poses = skeleton.forward_kinematics(values)
+    moved_m: dict[str, np.ndarray] = {}  # body -> how far (ground, m) the corrections so far moved it
+    for j in skeleton.joints:
+        parent, child = skeleton.joint_parent[j], skeleton.joint_child[j]
+        inherited = moved_m.get(parent, np.zeros(3))
+        if j not in target_mm:
+            moved_m[child] = inherited
+            continue
+        error_m = (target_mm[j] - frame.points(poses.joint_centre(j)[None])[0]) @ inv.T - inherited
+        r_parent = poses.body(parent)[0] if parent != "ground" else np.eye(3)
+        _shift_parent_offset(model, j, error_m, r_parent)
+        moved_m[child] = inherited + error_m
+    skeleton.state = model.initSystem()
 
 
 def _align_root(skeleton: Skeleton, values: Mapping[str, float], target_mm: Mapping[str, np.ndarray], frame: FrameMap) -> None:
