@@ -62,6 +62,11 @@ FIRST_PASS = {"stages": 2, "iterations": 100}
 #: lengths: the fold at the front of the crotch in sitting and squatting).
 SKIN_PASSES = ((1, MAX_REPAIR_MOVE_EDGES, 0, MAX_SKIN_MOVE_EDGES), (2, 2.0 * MAX_REPAIR_MOVE_EDGES, 0, MAX_SKIN_MOVE_EDGES),
                (2, 3.0 * MAX_REPAIR_MOVE_EDGES, 2, MAX_SKIN_MOVE_EDGES), (2, 5.0 * MAX_REPAIR_MOVE_EDGES, 3, 3.0 * MAX_SKIN_MOVE_EDGES))
+#: What the last resort leaves is worked on again up to three more times, from where it
+#: stopped, each time one element ring wider, with one more ring of skin freed and the freed
+#: skin allowed one more mean edge length (a fold crushed at the front of the crotch in deep
+#: hip flexion needs room around it; whether one go mends it there is sensitive to rounding).
+WIDER_PASSES = tuple((rings + k, interior, skin_rings + k, skin + k) for k in (1, 2, 3) for rings, interior, skin_rings, skin in SKIN_PASSES[-1:])
 
 
 @dataclass(frozen=True)
@@ -218,10 +223,11 @@ def repair_frame(posed: FEModel, parts: Parts, rest_mm: np.ndarray, edges_mm: np
     soft-tissue nodes around the inverted elements move with bone and skin nodes fixed; where
     elements stay inverted (most then have three or four nodes on the skin:
     thin elements at a skin fold), their skin nodes are freed as well, in up to
-    ``len(SKIN_PASSES)`` passes over wider regions. No node ends farther from its deformed
-    position than ``MAX_REPAIR_MOVE_EDGES`` of its mean edge length (``edges_mm`` (N,), at
-    rest) in the first pass, and than the bounds of ``SKIN_PASSES`` in the later ones (the
-    last resort: interior nodes five, skin nodes three). Bone nodes never move.
+    ``len(SKIN_PASSES) + len(WIDER_PASSES)`` passes over wider regions. No node ends farther
+    from its deformed position than ``MAX_REPAIR_MOVE_EDGES`` of its mean edge length
+    (``edges_mm`` (N,), at rest) in the first pass, and than the bounds of ``SKIN_PASSES`` and
+    ``WIDER_PASSES`` in the later ones (the last: interior nodes five, skin nodes six). Bone
+    nodes never move.
 
     :param sj: (M,) the scaled Jacobians of the positions the repair starts from, if known.
     :param start_mm: (N, 3) where the repair starts (e.g. the previous frame's repair offsets
@@ -237,7 +243,7 @@ def repair_frame(posed: FEModel, parts: Parts, rest_mm: np.ndarray, edges_mm: np
     start = posed if start_mm is None else posed.with_nodes(start_mm)
     result = untangle_region(start, rest_mm, fixed, MAX_REPAIR_MOVE_EDGES * edges_mm, rings=REPAIR_RINGS, threshold=UNTANGLED_SJ, target=below, sj=sj,
                              origin_mm=posed.nodes_mm, **FIRST_PASS)
-    for rings, interior_edges, skin_rings, skin_edges in SKIN_PASSES:
+    for rings, interior_edges, skin_rings, skin_edges in (*SKIN_PASSES, *WIDER_PASSES):
         left = np.flatnonzero(result.scaled_jacobians < below)
         if not left.size:
             break

@@ -73,13 +73,14 @@ def test_quality_gate_untangles_walking_and_moves_skin_only_a_little(tmp_path):
     assert 0.0 < result.skin_repair_mm == moved.max()
     assert np.count_nonzero(moved) < 0.02 * skin.size  # only around the folds
     # every node within its bound (mean rest edge lengths) of where the deformer put it
-    from iavca.pipeline import MAX_REPAIR_MOVE_EDGES, MAX_SKIN_MOVE_EDGES, SKIN_PASSES
+    from iavca.pipeline import MAX_REPAIR_MOVE_EDGES, MAX_SKIN_MOVE_EDGES, SKIN_PASSES, WIDER_PASSES
 
     edges = mean_edge_lengths(model)
     assert np.array_equal(rep.edges_mm, edges)
     move = np.linalg.norm(result.nodes_mm - deformed, axis=1)
-    assert np.all(move[skin] <= max(MAX_SKIN_MOVE_EDGES, *(p[3] for p in SKIN_PASSES)) * edges[skin] + 1e-9)
-    assert np.all(move <= max(MAX_SKIN_MOVE_EDGES, MAX_REPAIR_MOVE_EDGES, *(p[1] for p in SKIN_PASSES), *(p[3] for p in SKIN_PASSES)) * edges + 1e-9)
+    passes = (*SKIN_PASSES, *WIDER_PASSES)
+    assert np.all(move[skin] <= max(MAX_SKIN_MOVE_EDGES, *(p[3] for p in passes)) * edges[skin] + 1e-9)
+    assert np.all(move <= max(MAX_SKIN_MOVE_EDGES, MAX_REPAIR_MOVE_EDGES, *(p[1] for p in passes), *(p[3] for p in passes)) * edges + 1e-9)
     moved_nodes, offsets = result.repair_moves
     assert np.array_equal(np.flatnonzero(move > 0), moved_nodes) and np.allclose(deformed[moved_nodes] + offsets, result.nodes_mm[moved_nodes])
     # the same frame again, started from this repair (as a motion's next frame is): nothing left to do
