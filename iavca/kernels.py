@@ -1,11 +1,14 @@
-"""Compiled per-element loops (numba) for what runs on every element of every frame.
+"""Compiled loops (numba) for what touches every element or node of a body: each frame's
+volumes, scaled Jacobians, dihedral angles, rigid deviations and point-in-tet tests, skinning's
+blended points, and the set-up's face counts, node adjacency and point-to-polyline distances.
 
 A numpy expression over 800,000 tets makes a temporary array for each operation and goes
 through memory a dozen times; these loops read each element's corners once. They are compiled
-on first use and cached next to this file (``cache=True``), so a new process loads them in a
-fraction of a second. Callers pass contiguous float64 coordinates and int64 indices (the
-wrappers in :mod:`iavca.quality` do the conversion); the formulas are the ones documented
-there.
+on first use and cached (``cache=True``: next to this file, or in numba's user cache directory
+where that is not writable), so a new process loads them in a fraction of a second. Callers
+pass contiguous float64 coordinates and int64 indices (the wrappers in :mod:`iavca.quality`,
+:mod:`iavca.pose_quality`, :mod:`iavca.model`, :mod:`iavca.skinning`, :mod:`iavca.parts` and
+:mod:`iavca.smoothing` convert and check them); the formulas are the ones documented there.
 """
 
 from __future__ import annotations
@@ -127,6 +130,18 @@ def within_sphere(points: np.ndarray, centre: np.ndarray, radius: float) -> np.n
     for k in range(points.shape[0]):
         dx, dy, dz = points[k, 0] - centre[0], points[k, 1] - centre[1], points[k, 2] - centre[2]
         if dx * dx + dy * dy + dz * dz < r2:
+            out[n] = k
+            n += 1
+    return out[:n].copy()
+
+
+@numba.njit(cache=True, nogil=True)
+def within_box(points: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:  # pragma: no cover - compiled
+    """(K,) int64 indices, ascending, of the ``points`` (P, 3) with ``low <= p <= high`` ((3,) each)."""
+    out = np.empty(points.shape[0], np.int64)
+    n = 0
+    for k in range(points.shape[0]):
+        if low[0] <= points[k, 0] <= high[0] and low[1] <= points[k, 1] <= high[1] and low[2] <= points[k, 2] <= high[2]:
             out[n] = k
             n += 1
     return out[:n].copy()
@@ -303,18 +318,6 @@ def blend_dual_quaternions(points: np.ndarray, segments: np.ndarray, weights: np
         ty = 2.0 * (w0 * ey - we * vy + vz * ex - vx * ez)
         tz = 2.0 * (w0 * ez - we * vz + vx * ey - vy * ex)
         out[rows[k], 0], out[rows[k], 1], out[rows[k], 2] = rx + tx, ry + ty, rz + tz
-
-
-@numba.njit(cache=True, nogil=True)
-def within_box(points: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:  # pragma: no cover - compiled
-    """(K,) int64 indices, ascending, of the ``points`` (P, 3) with ``low <= p <= high`` ((3,) each)."""
-    out = np.empty(points.shape[0], np.int64)
-    n = 0
-    for k in range(points.shape[0]):
-        if low[0] <= points[k, 0] <= high[0] and low[1] <= points[k, 1] <= high[1] and low[2] <= points[k, 2] <= high[2]:
-            out[n] = k
-            n += 1
-    return out[:n].copy()
 
 
 @numba.njit(cache=True, nogil=True)

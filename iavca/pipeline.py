@@ -30,7 +30,7 @@ from .parts import Parts, parts_for
 from .pose_quality import PoseAssessor, PoseQuality
 from .posemap import PoseMapper
 from .quality import scaled_jacobians
-from .smoothing import mean_edge_lengths
+from .smoothing import improve_quality, interface_normals, mean_edge_lengths
 from .untangling import untangle_region
 
 log = logging.getLogger(__name__)
@@ -52,6 +52,15 @@ UNTANGLED_SJ = 1e-3
 #: ... or this share of its rest scaled Jacobian, if that is lower: a frame is not worked on
 #: again and again for a sliver of the avatar itself staying a sliver.
 REST_SJ_SHARE = 0.5
+#: A single pose's gate ends with a smoothing pass (:func:`iavca.smoothing.improve_quality`)
+#: over the elements below scaled Jacobian 0.2 (most made poor by the pose where soft tissue
+#: is compressed): bone nodes fixed, nodes on a tissue interface or the skin sliding along it,
+#: no skin node farther than IMPROVE_SKIN_EDGES of its mean edge length and no other farther
+#: than IMPROVE_EDGES, IMPROVE_SWEEPS sweeps. It costs 5-20 s at standard resolution, so a
+#: motion's frames skip it unless asked (``improve=True``, ``iavca repose --improve``).
+IMPROVE_SWEEPS = 10
+IMPROVE_EDGES = 1.0
+IMPROVE_SKIN_EDGES = 0.25
 #: The first pass (skin fixed) is kept short: what it leaves mostly needs the skin freed.
 FIRST_PASS = {"stages": 2, "iterations": 100}
 #: The passes that free the skin nodes of elements still inverted: (element rings, how far an
@@ -72,8 +81,8 @@ WIDER_PASSES = tuple((rings + k, interior, skin_rings + k, skin + k) for k in (1
 @dataclass(frozen=True)
 class FrameResult:
     """One repositioned frame: node positions (N, 3) mm, its quality after the gate, how many
-    elements were inverted before repair, how far the repair moved a skin node from where the
-    deformer put it (mm), and the time it took (s)."""
+    elements were inverted before repair, how far the gate (repair and smoothing) moved a skin
+    node from where the deformer put it (mm), and the time it took (s)."""
 
     name: str
     nodes_mm: np.ndarray
@@ -84,6 +93,8 @@ class FrameResult:
     #: (K,) the nodes the repair moved and (K, 3) how far (mm): the next frame of a motion starts
     #: its repair from the same offsets.
     repair_moves: tuple[np.ndarray, np.ndarray] = (np.zeros(0, np.int64), np.zeros((0, 3)))  # never written to
+    #: nodes the final smoothing pass moved (0 when it did not run)
+    smoothed_nodes: int = 0
 
     def without_positions(self) -> FrameResult:
         """This result without its node positions and repair offsets (what a motion keeps of
@@ -108,12 +119,14 @@ class Repositioner:
     edges_mm: np.ndarray  # (N,) mean edge length around each node at rest: the repair's scale
     repair_below: np.ndarray  # (M,) scaled Jacobian each element of a repaired frame must reach (repair_thresholds)
 
-    def pose(self, values_si: dict, name: str = "", *, repair: bool = True, warm_start: FrameResult | None = None) -> FrameResult:
+    def pose(self, values_si: dict, name: str = "", *, repair: bool = True, warm_start: FrameResult | None = None,
+             improve: bool = False) -> FrameResult:
         """Reposition to model coordinate values (SI units, as :meth:`Skeleton.resolve`).
 
         :param warm_start: the previous frame of a motion: its repair offsets are tried as the
             starting point of this frame's repair (kept only if they leave fewer elements to
             untangle), which makes a smooth motion's repairs short.
+        :param improve: end with the smoothing pass of :func:`improve_frame` (a single pose).
         """
         start = time.perf_counter()
         posed = self.skeleton.forward_kinematics(values_si)
@@ -127,33 +140,42 @@ class Repositioner:
             first, first_sj = self._warm_start(deformed, sj, warm_start)
             nodes, _ = repair_frame(self.model.with_nodes(deformed), self.parts, self.model.nodes_mm, self.edges_mm, sj=first_sj, start_mm=first,
                                      below=self.repair_below)
-            skin = self.model.boundary_nodes
-            skin_moved = float(np.linalg.norm(nodes[skin] - deformed[skin], axis=1).max())
             moved = np.flatnonzero(np.any(nodes != deformed, axis=1))
             moves = (moved, nodes[moved] - deformed[moved])
             shapes = self.assessor.moved(shapes, nodes, transforms, moved)
+        smoothed = 0
+        if improve:
+            improved = improve_frame(self.model.with_nodes(nodes), self.parts, self.edges_mm)
+            moved = np.flatnonzero(np.any(improved != nodes, axis=1))
+            shapes, nodes, smoothed = self.assessor.moved(shapes, improved, transforms, moved), improved, int(moved.size)
+        if nodes is not deformed:
+            skin = self.model.boundary_nodes
+            skin_moved = float(np.linalg.norm(nodes[skin] - deformed[skin], axis=1).max())
         quality = self.assessor.assess(nodes, transforms, shapes=shapes)
         if quality.n_inverted:
             log.warning("%s: %d inverted elements remain after repair", name or "frame", quality.n_inverted)
-        return FrameResult(name, nodes, quality, inverted, time.perf_counter() - start, skin_moved, moves)
+        return FrameResult(name, nodes, quality, inverted, time.perf_counter() - start, skin_moved, moves, smoothed)
 
-    def poses(self, frames_si, names, *, workers: int = 1) -> Iterator[FrameResult]:
+    def poses(self, frames_si, names, *, workers: int = 1, improve: bool = False) -> Iterator[FrameResult]:
         """:meth:`pose` of each frame of a motion, in order (``frames_si``: coordinate values
         per frame, ``names`` one per frame), each repair started from the previous frame's.
 
         :param workers: forked processes sharing the frames (:func:`iavca.interleave.interleaved`):
             worker ``w`` of ``W`` takes frames ``w, w + W, ...``, each repair then starting
             from the frame ``W`` before (results depend on ``W`` within the repair's bounds).
+        :param improve: as :meth:`pose`'s, for every frame.
         """
+        from functools import partial
+
         from .interleave import interleaved
 
-        return interleaved(self._chain, list(zip(frames_si, names)), workers)
+        return interleaved(partial(self._chain, improve=improve), list(zip(frames_si, names)), workers)
 
-    def _chain(self, frames: list[tuple[dict, str]]) -> Iterator[FrameResult]:
+    def _chain(self, frames: list[tuple[dict, str]], *, improve: bool = False) -> Iterator[FrameResult]:
         """:meth:`pose` of each (values, name) in turn, each warm-started from the last."""
         previous = None
         for values, name in frames:
-            previous = self.pose(values, name, warm_start=previous)
+            previous = self.pose(values, name, warm_start=previous, improve=improve)
             yield previous
 
     def _warm_start(self, deformed: np.ndarray, sj: np.ndarray, previous: FrameResult | None) -> tuple[np.ndarray, np.ndarray]:
@@ -258,6 +280,21 @@ def repair_frame(posed: FEModel, parts: Parts, rest_mm: np.ndarray, edges_mm: np
         result = untangle_region(posed.with_nodes(result.nodes_mm), rest_mm, fixed, limit, rings=rings, threshold=UNTANGLED_SJ,
                                  target=below, sj=result.scaled_jacobians, origin_mm=posed.nodes_mm)
     return result.nodes_mm, result.scaled_jacobians
+
+
+def improve_frame(posed: FEModel, parts: Parts, edges_mm: np.ndarray) -> np.ndarray:
+    """(N, 3) positions of a repaired frame after the smoothing pass (see ``IMPROVE_SWEEPS``):
+    the free nodes of its elements below scaled Jacobian 0.2 moved where that raises them,
+    bone nodes fixed, interface and skin nodes sliding along their surface, within
+    ``IMPROVE_SKIN_EDGES`` (skin) or ``IMPROVE_EDGES`` of their mean edge length ``edges_mm``
+    (N,). A node moves only where the worst element around it gets better."""
+    from .avatars.anatomy import smoothing_materials
+
+    skin = np.zeros(posed.n_nodes, bool)
+    skin[posed.boundary_nodes] = True
+    normals = interface_normals(posed, materials=smoothing_materials(posed))
+    limit = edges_mm * np.where(skin, IMPROVE_SKIN_EDGES, IMPROVE_EDGES)
+    return improve_quality(posed, parts.segmentation.node_is_bone, sweeps=IMPROVE_SWEEPS, normals=normals, n_random=8, max_move_mm=limit).nodes_mm
 
 
 def avatar_mass_kg(model: FEModel) -> float:

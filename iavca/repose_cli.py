@@ -93,7 +93,8 @@ def cmd_repose(args: argparse.Namespace) -> int:
                 bar.advance(task)
                 bar.refresh()
 
-            frames = rep.poses((r.values for r in resolved), labels, workers=workers if is_motion else 1)
+            improve = (not is_motion) if args.improve is None else args.improve
+            frames = rep.poses((r.values for r in resolved), labels, workers=workers if is_motion else 1, improve=improve)
             positions = stream_positions(frames, results, keep_positions=not is_motion, after=advance)
             if is_motion:
                 write_series(out / f"{name}.xdmf", model.tets, model.labels, times, positions, overwrite=True)
@@ -103,7 +104,7 @@ def cmd_repose(args: argparse.Namespace) -> int:
             label = name if not is_motion else f"{name}[{k}] t={times[k]:.3f}"
             rows.append(_row(label, fr))
             records.append({"pose": name, "frame": k, "time_s": times[k], "inverted_before_repair": fr.inverted_before_repair, "seconds": fr.seconds,
-                            "skin_repair_mm": fr.skin_repair_mm,
+                            "skin_repair_mm": fr.skin_repair_mm, "smoothed_nodes": fr.smoothed_nodes,
                             **fr.quality.to_dict()})
             if fr.quality.n_inverted:
                 failed.append(label)
@@ -143,6 +144,9 @@ def add_parser(sub) -> None:
     p.add_argument("--workers", type=int, default=1, help="processes sharing a motion's frames (default 1: the frames are memory-bound, and on "
                                                           "a 2-core machine two processes ran slower than one); worker w of W takes frames "
                                                           "w, w+W, ..., each repair starting from the frame W before")
+    p.add_argument("--improve", action=argparse.BooleanOptionalAction, default=None,
+                   help="end the quality gate with a smoothing pass over the elements below scaled Jacobian 0.2 (default: for a pose, "
+                        "not for a motion's frames: 5-20 s each at standard resolution)")
     p.add_argument("--k", action="store_true", help="also write each pose as an LS-DYNA split deck")
     p.add_argument("--no-png", action="store_true", help="no picture of each pose")
     p.add_argument("--strict", action="store_true", help="exit non-zero when a frame keeps inverted elements")

@@ -58,12 +58,8 @@ def dqs(points: np.ndarray, segments: np.ndarray, weights: np.ndarray, transform
     # shortest path: flip influences whose rotation lies in the other hemisphere of the first
     sign = np.where(np.einsum("nkc,nc->nk", qr, qr[:, 0]) < 0, -1.0, 1.0)
     ws = w * sign
-    return _dq_move(points, np.einsum("nk,nkc->nc", ws, qr), np.einsum("nk,nkc->nc", ws, qd))
-
-
-def _dq_move(points: np.ndarray, br: np.ndarray, bd: np.ndarray) -> np.ndarray:
-    """(N, 3) ``points`` moved by their blended dual quaternions: real parts ``br`` (N, 4),
-    dual parts ``bd`` (N, 4), (w, x, y, z), not yet normalized."""
+    br = np.einsum("nk,nkc->nc", ws, qr)
+    bd = np.einsum("nk,nkc->nc", ws, qd)
     norm = np.linalg.norm(br, axis=1, keepdims=True)
     c0 = br / norm
     ce = bd / norm
@@ -138,10 +134,11 @@ class SkinningPlan:
             padded = np.full((len(idx), width), influences[0], np.int64)
             padded[:, : len(influences)] = influences
             blended.append((rows[idx], padded, w, points[idx]))
-        parts = [np.concatenate([b[i] for b in blended]) if blended else np.zeros((0,) + shape) for i, shape in enumerate([(), (width,), (width,), (3,)])]
-        index, seg, w, pts = parts
-        return cls(len(points) if n_rows is None else n_rows, tuple(groups),
-                   _Blended(index.astype(np.int64), seg.astype(np.int64), w.astype(np.float64), np.ascontiguousarray(pts, dtype=np.float64)))
+        if blended:
+            index, seg, w, pts = (np.concatenate(column) for column in zip(*blended))
+        else:
+            index, seg, w, pts = np.zeros(0, np.int64), np.zeros((0, width), np.int64), np.zeros((0, width)), np.zeros((0, 3))
+        return cls(len(points) if n_rows is None else n_rows, tuple(groups), _Blended(index, seg, w, np.ascontiguousarray(pts)))
 
     def apply(self, transforms: SegmentTransforms, method: str = "lbs", out: np.ndarray | None = None) -> np.ndarray:
         """Skinned positions for this frame's ``transforms``, written into the plan's rows of

@@ -120,3 +120,27 @@ def test_motion_frames_resample_at_a_rate():
 
     with pytest.raises(InputError, match="walking.mot: bad resampling rate; field rate: expected > 0 Hz"):
         motion_frames(Skeleton(template_path()), walking, rate_hz=0.0)
+
+
+def test_a_pose_ends_with_a_bounded_smoothing_pass(tmp_path):
+    """female_small (small) sitting: the smoothing pass after the repair leaves fewer elements
+    below scaled Jacobian 0.2, none inverted, bones where they were, and every node within its
+    bound of where the repair left it (skin a quarter edge, sliding along the skin)."""
+    from iavca.avatars.make import make
+    from iavca.pipeline import IMPROVE_EDGES, IMPROVE_SKIN_EDGES, pose_frames, prepare
+
+    model = make(preset="female_small", resolution="small")
+    rep = prepare(model, tmp_path)
+    _, frames = pose_frames(rep.skeleton, "sitting")
+    plain = rep.pose(frames[0].values, "sitting")
+    smoothed = rep.pose(frames[0].values, "sitting", improve=True)
+    assert plain.smoothed_nodes == 0 < smoothed.smoothed_nodes
+    assert smoothed.quality.share_sj_below_threshold < plain.quality.share_sj_below_threshold - 0.003
+    assert smoothed.quality.n_inverted == 0 and smoothed.quality.soft_nodes_inside_bone == 0
+    bone = rep.parts.segmentation.node_is_bone
+    np.testing.assert_array_equal(smoothed.nodes_mm[bone], plain.nodes_mm[bone])
+    move = np.linalg.norm(smoothed.nodes_mm - plain.nodes_mm, axis=1)
+    skin = np.zeros(model.n_nodes, bool)
+    skin[model.boundary_nodes] = True
+    assert np.all(move[skin] <= IMPROVE_SKIN_EDGES * rep.edges_mm[skin] + 1e-9) and np.all(move <= IMPROVE_EDGES * rep.edges_mm + 1e-9)
+    assert np.count_nonzero(move) == smoothed.smoothed_nodes

@@ -89,6 +89,15 @@ def mesher_regions(labels: np.ndarray) -> np.ndarray:
     return np.where(np.isin(labels, (*DEPTH_SPLIT_LABELS, *regions)), DEPTH_SPLIT_LABELS[-1], labels)
 
 
+def smoothing_materials(model) -> np.ndarray:
+    """(M,) the materials whose interfaces are real surfaces, for
+    :func:`iavca.smoothing.interface_normals`: :func:`mesher_regions` for a model labelled as
+    the embedded avatars are (its label ids carry their tissue names), else its own labels."""
+    names = {int(k): v["name"] for k, v in tissue_table()["labels"].items()}
+    embedded = all(names.get(int(label)) == name for label, name in model.label_names.items())
+    return mesher_regions(model.labels) if embedded else np.asarray(model.labels)
+
+
 def label_regions(labels: np.ndarray, centroids_mm: np.ndarray, structures: list[Structure], soft_label: int) -> np.ndarray:
     """(M,) labels with the ``soft_label`` elements whose centroid (M, 3) lies inside a
     structure of a labels-only tissue given that tissue; other structures are ignored."""
