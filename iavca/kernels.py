@@ -338,3 +338,43 @@ def node_elements(tets: np.ndarray, n_nodes: int) -> tuple[np.ndarray, np.ndarra
             indices[fill[n]] = t
             fill[n] += 1
     return indptr, indices
+
+
+@numba.njit(cache=True, nogil=True)
+def _corner_sj(p: np.ndarray) -> float:  # pragma: no cover - compiled
+    """Verdict scaled Jacobian of the tet with corners ``p`` (4, 3) (as :func:`volumes_and_sj`)."""
+    e0x, e0y, e0z = p[1, 0] - p[0, 0], p[1, 1] - p[0, 1], p[1, 2] - p[0, 2]
+    e1x, e1y, e1z = p[2, 0] - p[1, 0], p[2, 1] - p[1, 1], p[2, 2] - p[1, 2]
+    e2x, e2y, e2z = p[0, 0] - p[2, 0], p[0, 1] - p[2, 1], p[0, 2] - p[2, 2]
+    e3x, e3y, e3z = p[3, 0] - p[0, 0], p[3, 1] - p[0, 1], p[3, 2] - p[0, 2]
+    e4x, e4y, e4z = p[3, 0] - p[1, 0], p[3, 1] - p[1, 1], p[3, 2] - p[1, 2]
+    e5x, e5y, e5z = p[3, 0] - p[2, 0], p[3, 1] - p[2, 1], p[3, 2] - p[2, 2]
+    jac = e3x * (e2y * e0z - e2z * e0y) + e3y * (e2z * e0x - e2x * e0z) + e3z * (e2x * e0y - e2y * e0x)
+    l0 = e0x * e0x + e0y * e0y + e0z * e0z
+    l1 = e1x * e1x + e1y * e1y + e1z * e1z
+    l2 = e2x * e2x + e2y * e2y + e2z * e2z
+    l3 = e3x * e3x + e3y * e3y + e3z * e3z
+    l4 = e4x * e4x + e4y * e4y + e4z * e4z
+    l5 = e5x * e5x + e5y * e5y + e5z * e5z
+    length = max(np.sqrt(max(l0 * l2 * l3, l0 * l1 * l4, l1 * l2 * l5, l3 * l4 * l5)), abs(jac))
+    return _SQRT2 * jac / length if length > _TINY else 0.0
+
+
+@numba.njit(cache=True, nogil=True)
+def star_min(nodes: np.ndarray, tets: np.ndarray, node: np.ndarray, pair_tet: np.ndarray, starts: np.ndarray, position: np.ndarray,
+             out: np.ndarray) -> None:  # pragma: no cover - compiled
+    """For each candidate ``c``: ``out[c]``, the smallest scaled Jacobian of its star (the
+    elements ``pair_tet[starts[c]:starts[c + 1]]`` of ``tets`` (M, 4)) with its node
+    ``node[c]`` moved to ``position[c]`` (C, 3) and the other nodes at ``nodes`` (N, 3)."""
+    p = np.empty((4, 3))
+    for c in range(node.size):
+        stop = starts[c + 1] if c + 1 < node.size else pair_tet.size
+        worst = np.inf
+        for q in range(starts[c], stop):
+            t = pair_tet[q]
+            for i in range(4):
+                n = tets[t, i]
+                for a in range(3):
+                    p[i, a] = position[c, a] if n == node[c] else nodes[n, a]
+            worst = min(worst, _corner_sj(p))
+        out[c] = worst

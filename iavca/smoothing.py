@@ -67,10 +67,19 @@ def interface_normals(model: FEModel, *, max_angle_deg: float = 35.0, materials:
     labels = model.labels if materials is None else np.asarray(materials)
     faces = tets[:, _FACES].reshape(-1, 3)
     owner = np.repeat(np.arange(len(tets)), 4)
-    key = np.sort(faces, axis=1)
-    order = np.lexsort(key.T[::-1])
-    key, faces, owner = key[order], faces[order], owner[order]
-    same = np.all(key[1:] == key[:-1], axis=1)
+    if model.n_nodes < 2**21:  # each face's sorted nodes as one int64 key, sorted the same way as the rows
+        from .kernels import face_keys
+
+        key = face_keys(np.ascontiguousarray(tets, dtype=np.int64), model.n_nodes, _FACES)
+        order = np.argsort(key, kind="stable")
+        key = key[order]
+        same = key[1:] == key[:-1]
+    else:
+        key = np.sort(faces, axis=1)
+        order = np.lexsort(key.T[::-1])
+        key = key[order]
+        same = np.all(key[1:] == key[:-1], axis=1)
+    faces, owner = faces[order], owner[order]
     first = np.ones(len(key), bool)
     first[1:] = ~same
     twin = np.full(len(key), -1)
@@ -113,14 +122,6 @@ def mean_edge_lengths(model: FEModel) -> np.ndarray:
     from .kernels import mean_edge_lengths as compiled
 
     return compiled(np.ascontiguousarray(model.nodes_mm, dtype=np.float64), np.ascontiguousarray(model.tets, dtype=np.int64))
-
-
-def _star_min(nodes: np.ndarray, tets: np.ndarray, pair_node: np.ndarray, pair_tet: np.ndarray, position: np.ndarray) -> np.ndarray:
-    """Scaled Jacobian of each (node, tet) pair with the node placed at ``position`` (P, 3)."""
-    corners = nodes[tets[pair_tet]]  # (P, 4, 3)
-    slot = tets[pair_tet] == pair_node[:, None]
-    corners[slot] = position
-    return _sj_from_corners(np.transpose(corners, (1, 0, 2)))
 
 
 def _lift_directions(nodes: np.ndarray, tets: np.ndarray, sj: np.ndarray, pair_node: np.ndarray, pair_tet: np.ndarray, starts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -175,9 +176,12 @@ def improve_quality(model: FEModel, fixed: np.ndarray, *, threshold: float = 0.2
     if normals is not None:
         fixed = fixed | np.isnan(normals).any(axis=1)
         normals = np.nan_to_num(normals)
+    from .kernels import star_min
+
     nodes = model.nodes_mm.copy()
     origin = model.nodes_mm
     tets = model.tets
+    tets64 = np.ascontiguousarray(tets, dtype=np.int64)
     adj = model.node_elements
     sj = scaled_jacobians(nodes, tets)
     below_before, min_before = int(np.sum(sj < threshold)), float(sj.min())
@@ -204,7 +208,8 @@ def improve_quality(model: FEModel, fixed: np.ndarray, *, threshold: float = 0.2
                 step = trial - nodes[candidates]
                 nrm = normals[candidates]
                 trial = nodes[candidates] + step - np.einsum("ij,ij->i", step, nrm)[:, None] * nrm
-            q = np.minimum.reduceat(_star_min(nodes, tets, pair_node, pair_tet, np.repeat(trial, counts, axis=0)), starts)
+            q = np.empty(len(candidates))
+            star_min(nodes, tets64, candidates, pair_tet, starts, np.ascontiguousarray(trial, dtype=np.float64), q)
             if max_move_mm is not None:
                 q[np.linalg.norm(trial - origin[candidates], axis=1) > max_move_mm[candidates]] = -np.inf
             better = q > best_q + 1e-9

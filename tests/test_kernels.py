@@ -150,3 +150,22 @@ def test_node_elements_as_a_stable_sort():
     adjacency = model.node_elements
     assert np.array_equal(adjacency.indices, np.argsort(flat, kind="stable") // 4)
     assert np.array_equal(adjacency.indptr, np.r_[0, np.cumsum(np.bincount(flat, minlength=model.n_nodes))])
+
+
+def test_star_min_is_the_smallest_scaled_jacobian_of_the_moved_star():
+    from conftest import make_model
+
+    model = make_model(jitter=0.2)
+    nodes, tets = model.nodes_mm, model.tets
+    candidates = np.array([5, 17, 30])
+    adj = model.node_elements
+    counts = adj.counts()[candidates]
+    pair_tet = adj.of_many(candidates)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    position = nodes[candidates] + np.random.default_rng(11).normal(size=(3, 3))
+    out = np.empty(3)
+    kernels.star_min(nodes, np.ascontiguousarray(tets, dtype=np.int64), candidates, pair_tet, starts, position, out)
+    for c, node in enumerate(candidates):
+        moved = nodes.copy()
+        moved[node] = position[c]
+        assert out[c] == pytest.approx(quality.scaled_jacobians(moved, tets[adj.of(node)]).min(), abs=1e-12)
