@@ -6,6 +6,8 @@ The public API::
     model = iavca.read_model("body.k")          # LS-DYNA, .npz, .vtu, .xdmf, .inp, .msh
     report = iavca.quality.assess(model)
     iavca.write_model(model, "body.vtu")
+    (sitting,) = iavca.reposition(model, "sitting")   # FrameResult: nodes_mm (N, 3), quality
+    iavca.write_model(model.with_nodes(sitting.nodes_mm), "sitting.k")
 """
 
 from . import quality
@@ -25,5 +27,15 @@ __all__ = [
     "create_plugin_manager",
     "quality",
     "read_model",
+    "reposition",
     "write_model",
 ]
+
+
+def __getattr__(name: str):
+    """``iavca.reposition`` on first use (the pipeline's imports stay out of ``import iavca``)."""
+    if name == "reposition":
+        from .pipeline import reposition
+
+        return reposition
+    raise AttributeError(f"module 'iavca' has no attribute {name!r}")

@@ -19,12 +19,13 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
+from .errors import InputError
 from .model import FEModel
 from .parts import Parts, parts_for
 from .pose_quality import PoseAssessor, PoseQuality
@@ -330,3 +331,46 @@ def prepare(model: FEModel, workdir: str | Path, *, deformer: str = DEFAULT_DEFO
     assessor = PoseAssessor(model, parts.segmentation)
     return Repositioner(model, parts, joints, skeleton, Path(osim), dict(resolved.values), mapper, fitted, deformer, assessor, mean_edge_lengths(model),
                         repair_thresholds(assessor.rest_shapes.scaled_jacobians))
+
+
+def reposition(avatar: FEModel | str | Path, pose: str | Mapping[str, float] | None = None, *, motion: str | Path | None = None,
+               map_name: str | None = None, start_s: float | None = None, end_s: float | None = None, stride: int = 1, rate_hz: float | None = None,
+               deformer: str = DEFAULT_DEFORMER, resolution: str = "standard", osim: str | Path | None = None, improve: bool | None = None,
+               workdir: str | Path | None = None, workers: int = 1) -> list[FrameResult]:
+    """Reposition an avatar to one pose or through a motion, in one call (:func:`prepare`, then
+    :meth:`Repositioner.poses`; use those to stream a long motion instead of keeping it).
+
+    :param avatar: an :class:`FEModel`, a file in any registered format, or ``"preset:NAME"``
+        (an embedded avatar at ``resolution``).
+    :param pose: a named pose (``iavca skeleton poses``: standing, walking, running, sitting,
+        squatting, ...) or coordinate name -> value (degrees for angles, metres for
+        translations; unnamed coordinates keep their defaults, out-of-range ones are clamped).
+    :param motion: a ``.mot`` file instead: through the coordinate map ``map_name`` if given,
+        windowed to ``start_s``-``end_s``, every ``stride``-th frame or resampled at ``rate_hz``.
+    :param osim: a scaled skeleton to use instead of scaling the template to the avatar.
+    :param improve: end each frame's quality gate with the smoothing pass (default: for a pose,
+        not for a motion).
+    :param workdir: where the scaled skeleton is written (default: a temporary directory,
+        removed afterwards).
+    :returns: one :class:`FrameResult` per frame: node positions (N, 3) mm and quality.
+    :raises InputError: neither or both of ``pose`` and ``motion``; unknown names and bad
+        files raise the errors of the functions they reach.
+    """
+    import tempfile
+
+    from .segment_cli import load_avatar
+
+    if (pose is None) == (motion is None):
+        raise InputError("say what to reposition to", field="pose/motion", expected="a pose or a motion", actual="both" if pose is not None else "neither")
+    model = avatar if isinstance(avatar, FEModel) else load_avatar(str(avatar), resolution)
+    with tempfile.TemporaryDirectory(prefix="iavca-") as scratch:
+        rep = prepare(model, workdir if workdir is not None else scratch, deformer=deformer, osim=osim)
+        if motion is not None:
+            _, frames = motion_frames(rep.skeleton, motion, map_name=map_name, start_s=start_s, end_s=end_s, stride=stride, rate_hz=rate_hz)
+            names = [f"{Path(motion).stem}[{k}]" for k in range(len(frames))]
+        elif isinstance(pose, str):
+            frames, names = pose_frames(rep.skeleton, pose)[1], [pose]
+        else:
+            frames, names = [rep.skeleton.resolve(pose)], ["pose"]
+        smooth = motion is None if improve is None else improve
+        return list(rep.poses([f.values for f in frames], names, workers=workers, improve=smooth))

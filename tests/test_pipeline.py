@@ -144,3 +144,26 @@ def test_a_pose_ends_with_a_bounded_smoothing_pass(tmp_path):
     skin[model.boundary_nodes] = True
     assert np.all(move[skin] <= IMPROVE_SKIN_EDGES * rep.edges_mm[skin] + 1e-9) and np.all(move <= IMPROVE_EDGES * rep.edges_mm + 1e-9)
     assert np.count_nonzero(move) == smoothed.smoothed_nodes
+
+
+def test_reposition_in_one_call(tmp_path):
+    import pytest
+
+    import iavca
+    from iavca.avatars.make import make
+    from iavca.errors import InputError
+
+    model = make(preset="female_small", resolution="small")
+    (sitting,) = iavca.reposition(model, "sitting")
+    assert sitting.name == "sitting" and sitting.nodes_mm.shape == model.nodes_mm.shape and sitting.quality.n_inverted == 0
+    assert sitting.smoothed_nodes > 0  # a pose is smoothed by default
+    (bent,) = iavca.reposition("preset:female_small", {"knee_angle_r": -60.0, "hip_flexion_r": 30.0}, resolution="small", improve=False,
+                               workdir=tmp_path)
+    assert bent.name == "pose" and bent.smoothed_nodes == 0 and (tmp_path / "skeleton.osim").is_file()
+    moved = np.linalg.norm(bent.nodes_mm - model.nodes_mm, axis=1)
+    assert moved.max() > 50.0  # the right leg moved
+    frames = iavca.reposition(model, motion=named_poses()["walking"], end_s=0.3, rate_hz=10.0)
+    assert [f.name for f in frames] == [f"walking[{k}]" for k in range(len(frames))] and len(frames) >= 2
+    assert all(f.smoothed_nodes == 0 and f.quality.n_inverted == 0 for f in frames)
+    with pytest.raises(InputError, match="say what to reposition to"):
+        iavca.reposition(model)
