@@ -23,6 +23,31 @@ _NORMAL_CORNERS = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]], dtype=n
 
 
 @numba.njit(cache=True, nogil=True)
+def _jacobian_and_sj(x0: float, y0: float, z0: float, x1: float, y1: float, z1: float, x2: float, y2: float, z2: float, x3: float, y3: float,
+                     z3: float) -> tuple[float, float]:  # pragma: no cover - compiled
+    """(``det(p1 - p0, p2 - p0, p3 - p0)``, Verdict scaled Jacobian) of the tet with corners
+    ``pk = (xk, yk, zk)``: the Jacobian over the largest product of the three edge lengths at
+    a corner, times sqrt(2); 0 for a collapsed tet. (Scalars, not an array: the callers' loops
+    stay free of copies.)"""
+    e0x, e0y, e0z = x1 - x0, y1 - y0, z1 - z0
+    e1x, e1y, e1z = x2 - x1, y2 - y1, z2 - z1
+    e2x, e2y, e2z = x0 - x2, y0 - y2, z0 - z2
+    e3x, e3y, e3z = x3 - x0, y3 - y0, z3 - z0
+    e4x, e4y, e4z = x3 - x1, y3 - y1, z3 - z1
+    e5x, e5y, e5z = x3 - x2, y3 - y2, z3 - z2
+    # det(e3, e2, e0) = det(p1 - p0, p2 - p0, p3 - p0)
+    jac = e3x * (e2y * e0z - e2z * e0y) + e3y * (e2z * e0x - e2x * e0z) + e3z * (e2x * e0y - e2y * e0x)
+    l0 = e0x * e0x + e0y * e0y + e0z * e0z
+    l1 = e1x * e1x + e1y * e1y + e1z * e1z
+    l2 = e2x * e2x + e2y * e2y + e2z * e2z
+    l3 = e3x * e3x + e3y * e3y + e3z * e3z
+    l4 = e4x * e4x + e4y * e4y + e4z * e4z
+    l5 = e5x * e5x + e5y * e5y + e5z * e5z
+    length = max(np.sqrt(max(l0 * l2 * l3, l0 * l1 * l4, l1 * l2 * l5, l3 * l4 * l5)), abs(jac))
+    return jac, (_SQRT2 * jac / length if length > _TINY else 0.0)
+
+
+@numba.njit(cache=True, nogil=True)
 def volumes_and_sj(nodes: np.ndarray, tets: np.ndarray, which: np.ndarray, volumes: np.ndarray, sj: np.ndarray) -> int:  # pragma: no cover - compiled
     """For each k, element ``t = which[k]`` of ``tets`` (M, 4) on ``nodes`` (N, 3): its signed
     volume ``volumes[k]`` (units of ``nodes`` cubed) and Verdict scaled Jacobian ``sj[k]``.
@@ -35,24 +60,9 @@ def volumes_and_sj(nodes: np.ndarray, tets: np.ndarray, which: np.ndarray, volum
         a, b, c, d = tets[t, 0], tets[t, 1], tets[t, 2], tets[t, 3]
         if min(a, b, c, d) < 0 or max(a, b, c, d) >= n:
             return k
-        e0x, e0y, e0z = nodes[b, 0] - nodes[a, 0], nodes[b, 1] - nodes[a, 1], nodes[b, 2] - nodes[a, 2]
-        e1x, e1y, e1z = nodes[c, 0] - nodes[b, 0], nodes[c, 1] - nodes[b, 1], nodes[c, 2] - nodes[b, 2]
-        e2x, e2y, e2z = nodes[a, 0] - nodes[c, 0], nodes[a, 1] - nodes[c, 1], nodes[a, 2] - nodes[c, 2]
-        e3x, e3y, e3z = nodes[d, 0] - nodes[a, 0], nodes[d, 1] - nodes[a, 1], nodes[d, 2] - nodes[a, 2]
-        e4x, e4y, e4z = nodes[d, 0] - nodes[b, 0], nodes[d, 1] - nodes[b, 1], nodes[d, 2] - nodes[b, 2]
-        e5x, e5y, e5z = nodes[d, 0] - nodes[c, 0], nodes[d, 1] - nodes[c, 1], nodes[d, 2] - nodes[c, 2]
-        # det(e3, e2, e0) = det(p1 - p0, p2 - p0, p3 - p0) = 6 V
-        jac = e3x * (e2y * e0z - e2z * e0y) + e3y * (e2z * e0x - e2x * e0z) + e3z * (e2x * e0y - e2y * e0x)
-        l0 = e0x * e0x + e0y * e0y + e0z * e0z
-        l1 = e1x * e1x + e1y * e1y + e1z * e1z
-        l2 = e2x * e2x + e2y * e2y + e2z * e2z
-        l3 = e3x * e3x + e3y * e3y + e3z * e3z
-        l4 = e4x * e4x + e4y * e4y + e4z * e4z
-        l5 = e5x * e5x + e5y * e5y + e5z * e5z
-        corner = max(l0 * l2 * l3, l0 * l1 * l4, l1 * l2 * l5, l3 * l4 * l5)
-        length = max(np.sqrt(corner), abs(jac))
-        volumes[k] = jac / 6.0
-        sj[k] = _SQRT2 * jac / length if length > _TINY else 0.0
+        jac, sj[k] = _jacobian_and_sj(nodes[a, 0], nodes[a, 1], nodes[a, 2], nodes[b, 0], nodes[b, 1], nodes[b, 2],
+                                      nodes[c, 0], nodes[c, 1], nodes[c, 2], nodes[d, 0], nodes[d, 1], nodes[d, 2])
+        volumes[k] = jac / 6.0  # jac = det(p1 - p0, p2 - p0, p3 - p0) = 6 V
     return -1
 
 
@@ -341,26 +351,6 @@ def node_elements(tets: np.ndarray, n_nodes: int) -> tuple[np.ndarray, np.ndarra
 
 
 @numba.njit(cache=True, nogil=True)
-def _corner_sj(p: np.ndarray) -> float:  # pragma: no cover - compiled
-    """Verdict scaled Jacobian of the tet with corners ``p`` (4, 3) (as :func:`volumes_and_sj`)."""
-    e0x, e0y, e0z = p[1, 0] - p[0, 0], p[1, 1] - p[0, 1], p[1, 2] - p[0, 2]
-    e1x, e1y, e1z = p[2, 0] - p[1, 0], p[2, 1] - p[1, 1], p[2, 2] - p[1, 2]
-    e2x, e2y, e2z = p[0, 0] - p[2, 0], p[0, 1] - p[2, 1], p[0, 2] - p[2, 2]
-    e3x, e3y, e3z = p[3, 0] - p[0, 0], p[3, 1] - p[0, 1], p[3, 2] - p[0, 2]
-    e4x, e4y, e4z = p[3, 0] - p[1, 0], p[3, 1] - p[1, 1], p[3, 2] - p[1, 2]
-    e5x, e5y, e5z = p[3, 0] - p[2, 0], p[3, 1] - p[2, 1], p[3, 2] - p[2, 2]
-    jac = e3x * (e2y * e0z - e2z * e0y) + e3y * (e2z * e0x - e2x * e0z) + e3z * (e2x * e0y - e2y * e0x)
-    l0 = e0x * e0x + e0y * e0y + e0z * e0z
-    l1 = e1x * e1x + e1y * e1y + e1z * e1z
-    l2 = e2x * e2x + e2y * e2y + e2z * e2z
-    l3 = e3x * e3x + e3y * e3y + e3z * e3z
-    l4 = e4x * e4x + e4y * e4y + e4z * e4z
-    l5 = e5x * e5x + e5y * e5y + e5z * e5z
-    length = max(np.sqrt(max(l0 * l2 * l3, l0 * l1 * l4, l1 * l2 * l5, l3 * l4 * l5)), abs(jac))
-    return _SQRT2 * jac / length if length > _TINY else 0.0
-
-
-@numba.njit(cache=True, nogil=True)
 def star_min(nodes: np.ndarray, tets: np.ndarray, node: np.ndarray, pair_tet: np.ndarray, starts: np.ndarray, position: np.ndarray,
              out: np.ndarray) -> None:  # pragma: no cover - compiled
     """For each candidate ``c``: ``out[c]``, the smallest scaled Jacobian of its star (the
@@ -376,5 +366,6 @@ def star_min(nodes: np.ndarray, tets: np.ndarray, node: np.ndarray, pair_tet: np
                 n = tets[t, i]
                 for a in range(3):
                     p[i, a] = position[c, a] if n == node[c] else nodes[n, a]
-            worst = min(worst, _corner_sj(p))
+            worst = min(worst, _jacobian_and_sj(p[0, 0], p[0, 1], p[0, 2], p[1, 0], p[1, 1], p[1, 2], p[2, 0], p[2, 1], p[2, 2], p[3, 0], p[3, 1],
+                                                p[3, 2])[1])
         out[c] = worst
