@@ -122,9 +122,8 @@ def segment(model: FEModel, joints_mm: dict[str, np.ndarray], *, rules_table: di
     names = list(kind)
     trunk_line, lines = _axes(joints, table)
     regions = _regions(joints, table, trunk_line, lines)
-    centroids = model.nodes_mm[model.tets].mean(axis=1)
     if like is None:
-        element_part, element_region = _element_parts(model, joints, table, names, regions, trunk_line, lines, is_bone_element, bone_labels, centroids)
+        element_part, element_region = _element_parts(model, joints, table, names, regions, trunk_line, lines, is_bone_element, bone_labels)
     else:
         if like.element_part.shape != (model.n_elements,) or like.names != tuple(names):
             raise InputError("parts carried by correspondence need a model with the same elements and labels", field="like",
@@ -132,7 +131,7 @@ def segment(model: FEModel, joints_mm: dict[str, np.ndarray], *, rules_table: di
         element_part, element_region = np.array(like.element_part, np.int64), np.array(like.element_region, np.int64)
     level_arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(trunk_line, axis=0), axis=1))])[1:-1]
     at = dict(zip(table["spine"]["levels"], level_arc))
-    seg = _segmentation(model, element_part, element_region, names, table, regions, is_bone_element, trunk_line, at, weights, centroids)
+    seg = _segmentation(model, element_part, element_region, names, table, regions, is_bone_element, trunk_line, at, weights)
     log.info("re-segmentation: %d parts, %d transition regions", len(names), len(regions))
     return Parts(element_part.astype(np.int32), tuple(names), MappingProxyType(kind), seg, element_region.astype(np.int32))
 
@@ -209,8 +208,8 @@ def _regions(joints: dict[str, np.ndarray], table: dict, trunk_line: np.ndarray,
 
 
 def _element_parts(model: FEModel, joints: dict[str, np.ndarray], table: dict, names: list[str], regions: list[TransitionRegion],
-                   trunk_line: np.ndarray, lines: dict[str, np.ndarray], is_bone_element: np.ndarray, bone_labels: dict[int, str],
-                   centroids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                   trunk_line: np.ndarray, lines: dict[str, np.ndarray], is_bone_element: np.ndarray, bone_labels: dict[int, str]
+                   ) -> tuple[np.ndarray, np.ndarray]:
     """((M,) part index of each element into ``names``, (M,) index of the transition band
     each element lies in into ``regions``, or -1), by the geometric rules (``bone_labels``:
     label -> name of the bone tissues, each a part of its own)."""
@@ -219,7 +218,7 @@ def _element_parts(model: FEModel, joints: dict[str, np.ndarray], table: dict, n
         element_part[model.labels == label] = names.index(name)
     # soft tissue: nearest group, then trunk levels or limb segments
     soft = np.flatnonzero(~is_bone_element)
-    pts = centroids[soft]
+    pts = model.nodes_mm[model.tets[soft]].mean(axis=1)  # the soft elements' centroids
     spine = table["spine"]
     groups = table["groups"]
     score = {"trunk": _polyline_distance(pts, trunk_line)[0] / groups["trunk"]["radius_mm"]}
@@ -302,8 +301,7 @@ def _spine_level(points: np.ndarray, table: dict, trunk_line: np.ndarray, at: di
     return np.searchsorted(edges, arc, side="right")
 
 
-def _segmentation(model, element_part, element_region, names, table, regions, is_bone_element, trunk_line, at, weights: bool,
-                  centroids: np.ndarray) -> Segmentation:
+def _segmentation(model, element_part, element_region, names, table, regions, is_bone_element, trunk_line, at, weights: bool) -> Segmentation:
     bodies = _part_bodies(table)
     spine = table["spine"]
     chain = [spine["below"], *spine["bodies"], spine["above"]]
@@ -317,7 +315,8 @@ def _segmentation(model, element_part, element_region, names, table, regions, is
             continue
         mask = element_part == p
         if bodies[name] == "spine":
-            element_body[mask] = np.array([body_id[b] for b in chain])[_spine_level(centroids[mask], table, trunk_line, at)]
+            centroids = model.nodes_mm[model.tets[mask]].mean(axis=1)
+            element_body[mask] = np.array([body_id[b] for b in chain])[_spine_level(centroids, table, trunk_line, at)]
         else:
             element_body[mask] = body_id[bodies[name]]
     used = {body_names[k] for k in np.unique(element_body[element_body >= 0]).tolist()}
