@@ -76,7 +76,7 @@ SKIN_PASSES = ((1, MAX_REPAIR_MOVE_EDGES, 0, MAX_SKIN_MOVE_EDGES), (2, 2.0 * MAX
 #: stopped, each time one element ring wider, with one more ring of skin freed and the freed
 #: skin allowed one more mean edge length (a fold crushed at the front of the crotch in deep
 #: hip flexion needs room around it; whether one go mends it there is sensitive to rounding).
-WIDER_PASSES = tuple((rings + k, interior, skin_rings + k, skin + k) for k in (1, 2, 3) for rings, interior, skin_rings, skin in SKIN_PASSES[-1:])
+WIDER_PASSES = tuple((SKIN_PASSES[-1][0] + k, SKIN_PASSES[-1][1], SKIN_PASSES[-1][2] + k, SKIN_PASSES[-1][3] + k) for k in (1, 2, 3))
 
 
 @dataclass(frozen=True)
