@@ -167,3 +167,5 @@ def test_reposition_in_one_call(tmp_path):
     assert all(f.smoothed_nodes == 0 and f.quality.n_inverted == 0 for f in frames)
     with pytest.raises(InputError, match="say what to reposition to"):
         iavca.reposition(model)
+    with pytest.raises(InputError, match="expected a pose or a motion, got 'both'"):
+        iavca.reposition(model, "sitting", motion=named_poses()["walking"])
