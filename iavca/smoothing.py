@@ -52,25 +52,16 @@ def interface_nodes(model: FEModel) -> np.ndarray:
 _FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
 
 
-def interface_normals(model: FEModel, *, max_angle_deg: float = 35.0, materials: np.ndarray | None = None) -> np.ndarray:
-    """(N, 3) unit normals of the nodes that may slide along the one interface they lie on.
-
-    Interfaces are the boundary and the faces between elements of different labels. A node on
-    exactly one interface (one pair of labels) whose face normals stay within ``max_angle_deg``
-    of their mean gets that mean; interior nodes get 0; nodes where interfaces meet or bend
-    sharply get NaN (they must stay fixed). Positive-volume elements are assumed.
-
-    :param materials: (M,) int per element, used instead of the labels to find interfaces
-        (e.g. skin, fat and muscle as one material: their depth split is no surface).
-    """
-    tets = model.tets
-    labels = model.labels if materials is None else np.asarray(materials)
+def interface_faces(tets: np.ndarray, labels: np.ndarray, n_nodes: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The faces on the boundary or between elements of different ``labels`` (M,):
+    ((F, 3) node indices, ordered as in their first tet (outward from it), (F,) that tet's
+    label, (F,) the other tet's label or -1 on the boundary)."""
     faces = tets[:, _FACES].reshape(-1, 3)
     owner = np.repeat(np.arange(len(tets)), 4)
-    if model.n_nodes < 2**21:  # each face's sorted nodes as one int64 key, sorted the same way as the rows
+    if n_nodes < 2**21:  # each face's sorted nodes as one int64 key, sorted the same way as the rows
         from .kernels import face_keys
 
-        key = face_keys(np.ascontiguousarray(tets, dtype=np.int64), model.n_nodes, _FACES)
+        key = face_keys(np.ascontiguousarray(tets, dtype=np.int64), n_nodes, _FACES)
         order = np.argsort(key, kind="stable")
         key = key[order]
         same = key[1:] == key[:-1]
@@ -85,9 +76,23 @@ def interface_normals(model: FEModel, *, max_angle_deg: float = 35.0, materials:
     twin = np.full(len(key), -1)
     twin[:-1][same] = np.arange(1, len(key))[same]
     keep = first & ((twin < 0) | (labels[owner] != labels[owner[np.maximum(twin, 0)]]))
-    lo_label = labels[owner[keep]]
-    hi_label = np.where(twin[keep] < 0, -1, labels[owner[np.maximum(twin[keep], 0)]])
-    f = faces[keep]
+    other = np.where(twin[keep] < 0, -1, labels[owner[np.maximum(twin[keep], 0)]])
+    return faces[keep], labels[owner[keep]], other
+
+
+def interface_normals(model: FEModel, *, max_angle_deg: float = 35.0, materials: np.ndarray | None = None) -> np.ndarray:
+    """(N, 3) unit normals of the nodes that may slide along the one interface they lie on.
+
+    Interfaces are the boundary and the faces between elements of different labels. A node on
+    exactly one interface (one pair of labels) whose face normals stay within ``max_angle_deg``
+    of their mean gets that mean; interior nodes get 0; nodes where interfaces meet or bend
+    sharply get NaN (they must stay fixed). Positive-volume elements are assumed.
+
+    :param materials: (M,) int per element, used instead of the labels to find interfaces
+        (e.g. skin, fat and muscle as one material: their depth split is no surface).
+    """
+    labels = model.labels if materials is None else np.asarray(materials)
+    f, lo_label, hi_label = interface_faces(model.tets, labels, model.n_nodes)
     # orient every face of one interface the same way: from the lower label to the higher
     flip = hi_label > lo_label
     pair = np.where(flip, lo_label * 1000 + hi_label, hi_label * 1000 + lo_label).astype(np.int64)

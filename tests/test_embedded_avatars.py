@@ -25,7 +25,7 @@ def female_small():
     return make("female_small", resolution="small")
 
 
-@pytest.mark.parametrize("resolution, lo, hi, share", [("small", 5_000, 15_000, 0.04), ("standard", 150_000, 180_000, 0.005)])  # shipped: 3.15 %, 0.39 %
+@pytest.mark.parametrize("resolution, lo, hi, share", [("small", 5_000, 15_000, 0.02), ("standard", 150_000, 180_000, 0.005)])  # shipped: 1.68 %, 0.39 %
 def test_standard_anatomy_sizes_labels_and_quality(resolution, lo, hi, share):
     std = load(resolution)
     model = std.model()
@@ -72,14 +72,17 @@ def test_individual_keeps_correspondence_quality_and_joints(female_small, small_
     sets = {ns.title[len(JOINT_SET_PREFIX):]: ns.nodes[0] for ns in female_small.node_sets}
     for name in ("hip_l", "knee_r", "shoulder_l", "L5_S1"):
         assert np.allclose(female_small.nodes_mm[sets[name]], target[name], atol=1e-9)
-    # skin nodes where their embedding puts them on the target skin, but for a slide of at most a quarter edge
+    # skin nodes where their embedding puts them on the target skin, but for a slide of at most a
+    # quarter edge, except where the untangling had to free them (lips, toes): 2.5 % of them here,
+    # the farthest 15.1 mm
     from iavca.avatars.individual import SKIN_SLIDE_EDGES
     from iavca.smoothing import mean_edge_lengths
 
     corners = assets.skin_triangles[small_std.skin_triangle]
     on_target = np.einsum("sk,skd->sd", small_std.skin_bary, surface.vertices_mm[corners])
     slide = np.linalg.norm(female_small.nodes_mm[small_std.skin_nodes] - on_target, axis=1)
-    assert 0.0 < slide.max() <= 1.2 * SKIN_SLIDE_EDGES * mean_edge_lengths(female_small)[small_std.skin_nodes].max()
+    bound = 1.2 * SKIN_SLIDE_EDGES * mean_edge_lengths(female_small)[small_std.skin_nodes]
+    assert slide.max() > 0.0 and np.mean(slide > bound) < 0.03 and slide.max() < 20.0
     assert np.median(slide) < 1.0  # mm
     stature = np.ptp(female_small.nodes_mm[:, 1])
     assert stature == pytest.approx(1520.0, abs=25.0)  # a coarse skin on a 1.52 m body
@@ -129,3 +132,15 @@ def test_labels_only_regions_take_only_soft_elements():
     labels = np.array([3, 44, 3])  # muscle inside, heart inside, muscle outside
     assert anatomy.label_regions(labels, centroids, [mediastinum, heart], soft_label=3).tolist() == [54, 44, 3]
     assert anatomy.labels_only_tissues() == {"Thoracic_cavity": 54}
+
+
+def test_a_resolution_labels_thin_tissues_as_regions_at_least_its_minimum_radius():
+    from iavca.avatars.primitives import Tube
+
+    cord = anatomy.Structure("Spinal_cord", Tube(np.array([[0.0, 0.0, 0.0], [0.0, 100.0, 0.0]]), 4.0))
+    centroids = np.array([[0.0, 50.0, 3.0], [0.0, 50.0, 7.0], [0.0, 50.0, 9.0]])
+    labels = np.full(3, 3)
+    assert anatomy.label_regions(labels, centroids, [cord], soft_label=3).tolist() == [3, 3, 3]  # a surfaced tissue by default
+    assert anatomy.label_regions(labels, centroids, [cord], soft_label=3, also=("Spinal_cord",)).tolist() == [41, 3, 3]
+    assert anatomy.label_regions(labels, centroids, [cord], soft_label=3, also=("Spinal_cord",), min_radius_mm=8.0).tolist() == [41, 41, 3]
+    assert anatomy.labels_only_tissues(("Spinal_cord",)) == {"Spinal_cord": 41, "Thoracic_cavity": 54}

@@ -2,7 +2,7 @@ import numpy as np
 
 from iavca import FEModel
 from iavca.quality import scaled_jacobians
-from iavca.smoothing import MAX_UNTANGLE_STEP, improve_quality, interface_nodes, interface_normals, untangle, untangle_patches
+from iavca.smoothing import MAX_UNTANGLE_STEP, improve_quality, interface_faces, interface_nodes, interface_normals, untangle, untangle_patches
 
 from conftest import block_mesh, make_model
 
@@ -71,3 +71,24 @@ def test_untangle_patches_resets_a_knot():
     a, b = inner[0], inner[1]
     xyz[[a, b]] = xyz[[b, a]] + 1.0  # two neighbours swapped: a knot
     _untangled(xyz, tets, untangle_patches)
+
+
+def test_interface_faces_are_the_boundary_and_the_faces_between_labels_once_each():
+    model = make_model(3)
+    faces, label, other = interface_faces(model.tets, model.labels, model.n_nodes)
+    boundary = {tuple(sorted(f)) for f in model.boundary_faces.tolist()}
+    on_boundary = other == -1
+    assert {tuple(sorted(f)) for f in faces[on_boundary].tolist()} == boundary and on_boundary.sum() == len(boundary)
+    assert np.all(label[~on_boundary] != other[~on_boundary]) and {2, 3} <= set(label.tolist()) | set(other.tolist())
+    keys = [tuple(sorted(f)) for f in faces.tolist()]
+    assert len(set(keys)) == len(keys)
+    # every face is ordered outward from the tet whose label it reports: its normal points away from that tet's centroid
+    centroid = model.nodes_mm[model.tets].mean(axis=1)
+    p = model.nodes_mm[faces]
+    normal = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    owner = {}
+    for t, tet in enumerate(model.tets.tolist()):
+        for f in ((1, 2, 3), (0, 3, 2), (0, 1, 3), (0, 2, 1)):
+            owner.setdefault((tuple(sorted(tet[k] for k in f)), int(model.labels[t])), t)
+    toward = np.array([centroid[owner[(k, int(lab))]] for k, lab in zip(keys, label.tolist())])
+    assert np.all(np.einsum("ij,ij->i", normal, p[:, 0] - toward) > 0)

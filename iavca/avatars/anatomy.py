@@ -76,10 +76,11 @@ def label_ids() -> dict[str, int]:
 DEPTH_SPLIT_LABELS = (1, 2, 3)
 
 
-def labels_only_tissues() -> dict[str, int]:
+def labels_only_tissues(also: tuple[str, ...] = ()) -> dict[str, int]:
     """Name -> id of the tissues that are regions labelled after meshing, with no mesher
-    surface (``labels_only`` in ``tissues.toml``: the mediastinum)."""
-    return {v["name"]: int(k) for k, v in tissue_table()["labels"].items() if v.get("labels_only")}
+    surface (``labels_only`` in ``tissues.toml``: the mediastinum), and of the tissues named in
+    ``also`` (a resolution's ``labels_only``: too thin for its elements)."""
+    return {v["name"]: int(k) for k, v in tissue_table()["labels"].items() if v.get("labels_only") or v["name"] in also}
 
 
 def mesher_regions(labels: np.ndarray) -> np.ndarray:
@@ -98,15 +99,27 @@ def smoothing_materials(model) -> np.ndarray:
     return mesher_regions(model.labels) if embedded else np.asarray(model.labels)
 
 
-def label_regions(labels: np.ndarray, centroids_mm: np.ndarray, structures: list[Structure], soft_label: int) -> np.ndarray:
+def label_regions(labels: np.ndarray, centroids_mm: np.ndarray, structures: list[Structure], soft_label: int, *, also: tuple[str, ...] = (),
+                  min_radius_mm: float = 0.0) -> np.ndarray:
     """(M,) labels with the ``soft_label`` elements whose centroid (M, 3) lies inside a
-    structure of a labels-only tissue given that tissue; other structures are ignored."""
-    ids = labels_only_tissues()
+    structure of a labels-only tissue (:func:`labels_only_tissues` of ``also``) given that
+    tissue; other structures are ignored. A tube's radius and an ellipsoid's semi-axes count as
+    at least ``min_radius_mm`` (a coarse mesh's elements must have their centroid inside)."""
+    ids = labels_only_tissues(also)
     out = labels.copy()
     for r in structures:
         if r.name in ids:
-            out[(out == soft_label) & r.shape.contains(centroids_mm)] = ids[r.name]
+            out[(out == soft_label) & _at_least(r.shape, min_radius_mm).contains(centroids_mm)] = ids[r.name]
     return out
+
+
+def _at_least(shape, radius_mm: float):
+    """``shape`` with its radius (tube) or semi-axes (ellipsoid) at least ``radius_mm``."""
+    if isinstance(shape, Tube):
+        return replace(shape, radius=max(shape.radius, radius_mm))
+    if isinstance(shape, Ellipsoid):
+        return replace(shape, semi_axes=np.maximum(shape.semi_axes, radius_mm))
+    return shape
 
 
 @dataclass(frozen=True, eq=False)

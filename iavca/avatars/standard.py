@@ -2,7 +2,7 @@
 
 Maintainers run this (``iavca avatar build-standard``) when the anatomy changes; users never
 do: the result ships as package data (:mod:`.store`). It needs the optional ``mesher`` extra
-(TetGen, AGPL-3.0, imported here only; pyacvd; pyvista).
+(TetGen, AGPL-3.0, and Gmsh, GPL-2.0-or-later, imported here only; pyacvd; pyvista).
 
 Steps, each a function below:
 
@@ -13,11 +13,14 @@ Steps, each a function below:
    mesh nodes: the report's joint-centre nodes), with a region seed per structure;
 4. the flat tets TetGen leaves on the skin with two faces on it removed (:mod:`.caps`: no node
    move can mend them; the skin edge between their faces is flipped);
-5. the mediastinum labelled (a region, no surface); the soft tissue split by depth into skin,
-   subcutaneous fat and muscle (``tissues.toml``);
-6. sliver removal by quality-constrained node moves (:mod:`iavca.smoothing`): free nodes
-   anywhere, interface nodes along their interface, the MakeHuman skin vertices never (a clustered
-   skin's vertices slide along it too: they are embedded in the MakeHuman skin afterwards).
+5. rounds of sliver removal (``improve_rounds``), each: Gmsh's edge and face swaps inside every
+   mesher region, their surfaces fixed (:mod:`.swaps`; where ``swap_iterations`` > 0), then
+   the labelling (the mediastinum and the resolution's other ``labels_only`` tissues as
+   regions, no surface; the soft tissue split by depth into skin, subcutaneous fat and muscle,
+   ``tissues.toml``) and quality-constrained node moves (:mod:`iavca.smoothing`): free nodes
+   anywhere, interface nodes along their interface, the MakeHuman skin vertices never (a
+   clustered skin's vertices slide along it too: they are embedded in the MakeHuman skin
+   afterwards).
 
 The ``standard`` resolution keeps all 13,380 MakeHuman skin vertices as its first nodes; the
 ``small`` one uses a decimated, relaxed skin of a few thousand vertices.
@@ -42,6 +45,7 @@ from . import anatomy
 from .bodies import BodySpec, BodySurface, joint_centres
 from .caps import drop_caps
 from .makehuman import DM_TO_MM, MacroParameters, MakeHumanAssets
+from .swaps import swap_improve
 from .store import data_path, joint_node_sets, save
 from .surface import polydata, repair
 
@@ -63,7 +67,14 @@ class Resolution:
     skin_vertices: int  # 0 = all MakeHuman skin vertices, else an evenly clustered skin
     min_layer_mm: float  # bone shells (ribs, cranium) at least this thick
     clearance_mm: float  # every structure at least this far inside the skin
-    smoothing_sweeps: int
+    smoothing_sweeps: int  # per round
+    improve_rounds: int  # rounds of swaps (if any) and smoothing
+    swap_iterations: int  # Gmsh optimizer passes (edge and face swaps) after meshing; 0: none
+    labels_only: tuple[str, ...] = ()  # tissues labelled after meshing at this resolution (too thin for its elements)
+    region_min_radius_mm: float = 0.0  # a labelled region's tube radius / semi-axes at least this
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "labels_only", tuple(self.labels_only))
 
 
 def resolutions() -> dict[str, Resolution]:
@@ -228,6 +239,15 @@ def split_soft_tissue(model: FEModel, fat_depth_mm: float) -> np.ndarray:
     return labels
 
 
+def _labelled(nodes: np.ndarray, tets: np.ndarray, regions: np.ndarray, placed: list[anatomy.Structure], res: Resolution) -> FEModel:
+    """The mesh with its tissue labels: the mesher's ``regions`` (M,), the labels-only
+    tissues (the mediastinum) labelled by centroid, the soft tissue split by depth."""
+    names = {v: k for k, v in anatomy.label_ids().items()}
+    labels = anatomy.label_regions(regions, nodes[tets].mean(axis=1), placed, SOFT_LABEL, also=res.labels_only, min_radius_mm=res.region_min_radius_mm)
+    model = FEModel.from_arrays(nodes, tets, labels, label_names=names, title=f"iavca standard anatomy ({res.name})")
+    return model.with_labels(split_soft_tissue(model, float(anatomy.tissue_table()["fat_depth_mm"])), names)
+
+
 def build(res: Resolution, body: StandardBody | None = None, assets: MakeHumanAssets | None = None) -> tuple[FEModel, np.ndarray, np.ndarray]:
     """The standard anatomy at ``res``: (model, skin triangle (S,), barycentric (S, 3)) where
     the last two embed each boundary node of the model (``model.boundary_nodes`` order) in
@@ -238,34 +258,33 @@ def build(res: Resolution, body: StandardBody | None = None, assets: MakeHumanAs
     if res.skin_vertices:
         skin_v, skin_f = coarse_skin(skin_v, skin_f, res.skin_vertices)
     placed = anatomy.place(body.joints_mm, body.heads_mm, body.surface.vertices_mm, body.surface.triangles, min_layer_mm=res.min_layer_mm)
-    regions = anatomy.labels_only_tissues()
-    fitted = anatomy.fit([s for s in placed if s.name not in regions], skin_v, skin_f, edge_mm=res.edge_mm, min_edge_mm=res.min_edge_mm,
+    labels_only = anatomy.labels_only_tissues(res.labels_only)
+    fitted = anatomy.fit([s for s in placed if s.name not in labels_only], skin_v, skin_f, edge_mm=res.edge_mm, min_edge_mm=res.min_edge_mm,
                          clearance_mm=res.clearance_mm)
     inserted = _joints_inside(body.joints_mm, skin_v, skin_f)
     nodes, tets, labels = tetrahedralize(skin_v, skin_f, fitted, inserted, res)
     keep = drop_caps(nodes, tets)  # flat tets on the skin: no node move can mend them
-    tets, labels = tets[keep], labels[keep]
-    ids = anatomy.label_ids()
-    names = {v: k for k, v in ids.items()}
-    labels = anatomy.label_regions(labels, nodes[tets].mean(axis=1), placed, SOFT_LABEL)
-    model = FEModel.from_arrays(nodes, tets, labels, label_names=names, title=f"iavca standard anatomy ({res.name})")
-    model = FEModel.from_arrays(nodes, tets, split_soft_tissue(model, float(anatomy.tissue_table()["fat_depth_mm"])), label_names=names,
-                                title=model.title)
+    tets, regions = tets[keep], labels[keep]
     n_skin = len(skin_v)
-    node_of = dict(zip(inserted, range(n_skin, n_skin + len(inserted))))
-    tree = cKDTree(nodes)
-    joint_nodes = np.array([node_of[name] if name in node_of else int(tree.query(xyz)[1]) for name, xyz in body.joints_mm.items()])
-    fixed = np.zeros(model.n_nodes, bool)
-    fixed[:n_skin] = res.skin_vertices == 0  # a clustered skin's vertices may slide along it: they are embedded after
-    fixed[n_skin:n_skin + len(inserted)] = True
-    before = assess(model)
-    smoothed = improve_quality(model, fixed, sweeps=res.smoothing_sweeps, normals=interface_normals(model, materials=anatomy.mesher_regions(model.labels)))
-    model = model.with_nodes(smoothed.nodes_mm)
+    fixed = np.zeros(len(nodes), bool)
+    fixed[n_skin:n_skin + len(inserted)] = True  # the joint centres
+    before = assess(_labelled(nodes, tets, regions, placed, res))
+    for _ in range(res.improve_rounds):
+        if res.swap_iterations:
+            nodes, tets, regions = swap_improve(nodes, tets, regions, fixed, iterations=res.swap_iterations)
+        model = _labelled(nodes, tets, regions, placed, res)
+        pinned = fixed.copy()
+        pinned[:n_skin] = res.skin_vertices == 0  # a clustered skin's vertices may slide along it: they are embedded after
+        nodes = improve_quality(model, pinned, sweeps=res.smoothing_sweeps, normals=interface_normals(model, materials=regions)).nodes_mm
+    model = _labelled(nodes, tets, regions, placed, res)
     after = assess(model)
     log.info("standard %s: scaled Jacobian < 0.2 %.2f%% -> %.2f%%, inverted %d -> %d", res.name, 100 * before.share_sj_below_threshold,
              100 * after.share_sj_below_threshold, before.n_inverted, after.n_inverted)
+    node_of = dict(zip(inserted, range(n_skin, n_skin + len(inserted))))
+    tree = cKDTree(nodes)
+    joint_nodes = np.array([node_of[name] if name in node_of else int(tree.query(xyz)[1]) for name, xyz in body.joints_mm.items()])
     sets = joint_node_sets(body.joints_mm, joint_nodes)
-    model = FEModel.from_arrays(model.nodes_mm, model.tets, model.labels, label_names=names, node_sets=sets, title=model.title)
+    model = FEModel.from_arrays(model.nodes_mm, model.tets, model.labels, label_names=model.label_names, node_sets=sets, title=model.title)
     boundary = model.boundary_nodes
     tri, bary = _skin_embedding(model.nodes_mm[boundary], body.surface.vertices_mm, body.surface.triangles)
     return model, tri, bary
@@ -288,6 +307,7 @@ def build_and_save(name: str, path=None, *, overwrite: bool = False):
         "built": datetime.date.today().isoformat(),
         "iavca": importlib.metadata.version("iavca"),
         "tetgen": importlib.metadata.version("tetgen"),
+        **({"gmsh": importlib.metadata.version("gmsh")} if res.swap_iterations else {}),
         "seconds": round(time.perf_counter() - start, 1),
         "quality": {"inverted": q.n_inverted, "share_below_0_2": q.share_sj_below_threshold, "min_dihedral_deg": q.min_dihedral_deg},
         "rebuild": f"iavca avatar build-standard --resolution {name}",
