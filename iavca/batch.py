@@ -35,9 +35,6 @@ resolution = "small"            # small or standard (embedded avatars)
 deformers = ["dqs"]             # any registered deformer (iavca plugins)
 poses = ["sitting", "squatting"]  # named poses: standing, walking, running, sitting, squatting
 
-# [pose_deformers]              # poses that use other deformers than `deformers`
-# squatting = ["dqs+arap"]
-
 # motions = [{ file = "walk.mot", map = "rajagopal", stride = 2 }]
 
 [outputs]
@@ -106,8 +103,7 @@ def _file_hash(path: Path) -> str:
 
 
 def read_plan(path: str | Path) -> list[Case]:
-    """The cases of a plan file, in order: per avatar, each deformer's poses, then the poses
-    of ``[pose_deformers]`` with theirs; then the motions."""
+    """The cases of a plan file, in order (avatar, deformer, then poses, then motions)."""
     path = Path(path)
     plan = read_toml_file(path, "plan")
     avatars = plan.get("avatars")
@@ -127,31 +123,13 @@ def read_plan(path: str | Path) -> list[Case]:
             raise InputError("a motion needs a file", path=path, field=f"motions[{k}].file", expected="a .mot path", actual="none")
         m["file"] = str((path.parent / m["file"]).resolve()) if not Path(m["file"]).is_absolute() else m["file"]
     outputs = {"vtu": True, "png": False, **plan.get("outputs", {})}
-    per_pose = _pose_deformers(plan, poses, path)
-    deformers = plan.get("deformers", [DEFAULT_DEFORMER])
-    cases = [Case(a, d, p, None, plan.get("resolution", "small"), outputs) for a in avatars
-             for d, p in [(d, p) for d in deformers for p in poses if p not in per_pose] + [(d, p) for p in poses if p in per_pose for d in per_pose[p]]]
-    cases += [Case(a, d, None, m, plan.get("resolution", "small"), outputs) for a in avatars for d in deformers for m in motions]
+    cases = [Case(a, d, p, None, plan.get("resolution", "small"), outputs) for a in avatars for d in plan.get("deformers", [DEFAULT_DEFORMER]) for p in poses]
+    cases += [Case(a, d, None, m, plan.get("resolution", "small"), outputs) for a in avatars for d in plan.get("deformers", [DEFAULT_DEFORMER]) for m in motions]
     keys = [c.key for c in cases]
     if len(set(keys)) != len(keys):
         raise InputError("two cases would share a directory (same avatar name, deformer and pose)", path=path, field="avatars",
                          expected="unique names", actual=", ".join(sorted({k for k in keys if keys.count(k) > 1})))
     return cases
-
-
-def _pose_deformers(plan: dict, poses: list, path: Path) -> dict[str, list[str]]:
-    """The plan's ``[pose_deformers]``: pose -> the deformers it uses instead of ``deformers``."""
-    table = plan.get("pose_deformers", {})
-    if not isinstance(table, dict):
-        raise InputError("pose_deformers must be a table", path=path, field="pose_deformers", expected="pose = [deformer, ...]", actual=str(table))
-    for pose, names in table.items():
-        if pose not in poses:
-            raise InputError("pose_deformers names a pose the plan does not list", path=path, field=f"pose_deformers.{pose}", expected=f"one of {poses}",
-                             actual=pose)
-        if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
-            raise InputError("pose_deformers lists deformer names", path=path, field=f"pose_deformers.{pose}", expected='["dqs+arap", ...]',
-                             actual=str(names))
-    return table
 
 
 def is_done(case: Case, out: Path) -> bool:

@@ -9,14 +9,11 @@ import os
 import signal
 import threading
 import time
-from pathlib import Path
 
 import pytest
 
 from iavca.batch import EXAMPLE_PLAN, read_plan, run_batch
 from iavca.errors import InputError
-
-ROOT = Path(__file__).resolve().parents[1]
 
 PLAN = '''
 resolution = "small"
@@ -75,19 +72,6 @@ def test_example_plan_parses(tmp_path):
     (tmp_path / "bad.toml").write_text('poses = ["sitting"]\n')
     with pytest.raises(InputError, match="no avatars"):
         read_plan(tmp_path / "bad.toml")
-
-
-def test_poses_can_take_their_own_deformers(tmp_path):
-    cases = read_plan(ROOT / "docs" / "examples" / "demo_case_studies.toml")
-    assert len(cases) == 16 and [c.key for c in cases[:4]] == ["male_average__dqs__walking", "male_average__dqs__running",
-                                                               "male_average__dqs-arap__sitting", "male_average__dqs-arap__squatting"]
-    body = '[[avatars]]\npreset = "female_small"\n'
-    (tmp_path / "a.toml").write_text('poses = ["sitting"]\n[pose_deformers]\nsquatting = ["dqs+arap"]\n' + body)
-    with pytest.raises(InputError, match="pose_deformers.squatting"):
-        read_plan(tmp_path / "a.toml")
-    (tmp_path / "b.toml").write_text('poses = ["sitting"]\n[pose_deformers]\nsitting = "dqs+arap"\n' + body)
-    with pytest.raises(InputError, match="lists deformer names"):
-        read_plan(tmp_path / "b.toml")
 
 
 def test_small_plan_runs_and_resumes(tmp_path, cluster):

@@ -161,11 +161,10 @@ def test_factorization_is_reused_for_every_frame(bar, monkeypatch):
 
 
 # ---------------------------------------------------------------------------- conformance
-@pytest.mark.parametrize("name", ["lbs", "dqs", "rbf", "lbs+rbf", "dqs+arap", "smoothstep"])
+@pytest.mark.parametrize("name", ["lbs", "dqs", "rbf", "lbs+rbf", "smoothstep"])
 def test_conformance_of_registered_deformers(name):
     spec = deformers().get(name)
-    # libigl fits ARAP's rotations in single precision: a rigid motion comes back within ~1e-5 mm
-    passed = check_deformer(spec.factory, rigid_atol_mm=1e-4 if name == "dqs+arap" else 1e-6)
+    passed = check_deformer(spec.factory)
     assert len(passed) == 14
 
 
@@ -290,21 +289,3 @@ def test_rbf_alone_and_lbs_alone_fail_as_the_report_found(bent_110):
     assert bent_110["rbf"].n_inverted > 0  # squeezed elements
     assert bent_110["lbs"].soft_nodes_inside_bone > 0  # soft tissue overlaps the bone
     assert bent_110["lbs"].n_inverted > 0
-
-
-def test_arap_relaxation_mends_the_bend_that_skinning_folds_and_keeps_bones(bar):
-    from iavca.quality import volumes_and_scaled_jacobians
-
-    dqs = create_deformer("dqs").fit(bar.model, bar.segmentation, bar.rig)
-    arap = create_deformer("dqs+arap").fit(bar.model, bar.segmentation, bar.rig)
-    bend = figure9.bend(90)
-    skinned, relaxed = dqs.deform(bend), arap.deform(bend)
-    _, sj_skinned = volumes_and_scaled_jacobians(skinned, bar.model.tets)
-    volumes, sj_relaxed = volumes_and_scaled_jacobians(relaxed, bar.model.tets)
-    assert np.sum(sj_skinned <= 0) == 108 and np.sum(volumes <= 0) <= 20  # measured: 108 -> 16 inverted
-    assert np.mean(sj_relaxed < 0.2) < 0.3 * np.mean(sj_skinned < 0.2)  # 1.72 % -> 0.34 %
-    bone = bar.segmentation.node_is_bone
-    np.testing.assert_array_equal(relaxed[bone], skinned[bone])
-    assert np.abs(relaxed[~bone] - skinned[~bone]).max() > 1.0  # the soft tissue did move (mm)
-    with pytest.raises(IavcaError, match="`iterations` must be a positive integer"):
-        create_deformer("dqs+arap", iterations=0)

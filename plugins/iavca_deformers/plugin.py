@@ -5,7 +5,6 @@ from __future__ import annotations
 from iavca.hookspecs import DeformerSpec, hookimpl
 
 from .regional import RBF, LBSRBF
-from .relaxed import DQSARAP
 from .skinning import DQS, LBS
 
 
@@ -16,5 +15,4 @@ def iavca_deformers() -> list[DeformerSpec]:
         DeformerSpec("dqs", DQS, "dual-quaternion skinning of every node, same weights as lbs (default)"),
         DeformerSpec("rbf", RBF, "thin-plate-spline morphing of transition regions from rigid bone and soft tissue (report Eq. 1-3)"),
         DeformerSpec("lbs+rbf", LBSRBF, "the report's hybrid: skin by LBS, bones rigid, interior soft tissue by TPS"),
-        DeformerSpec("dqs+arap", DQSARAP, "dqs, then as-rigid-as-possible relaxation of the soft tissue, bones fixed (deep flexion)"),
     ]

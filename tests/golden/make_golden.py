@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 POSES = ("walking", "running", "sitting", "squatting")
-DEFORMERS = ("lbs", "dqs", "rbf", "lbs+rbf", "dqs+arap")
+DEFORMERS = ("lbs", "dqs", "rbf", "lbs+rbf")
 AVATAR = "female_small"
 HERE = Path(__file__).resolve().parent
 
