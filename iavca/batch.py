@@ -25,7 +25,7 @@ from pathlib import Path
 
 from .data import read_toml_file
 from .errors import InputError
-from .pipeline import DEFAULT_DEFORMER, stream_positions
+from .pipeline import DEFAULT_DEFORMER, improves, stream_positions
 
 log = logging.getLogger(__name__)
 
@@ -191,7 +191,7 @@ def _run_case(case: Case, rep):
         times, frames = pose_frames(rep.skeleton, case.pose)
     else:
         times, frames = motion_frames(rep.skeleton, case.motion["file"], map_name=case.motion.get("map"), stride=int(case.motion.get("stride", 1)))
-    return times, rep.poses((f.values for f in frames), [case.what] * len(frames), improve=bool(case.pose))  # a pose is smoothed, a motion not
+    return times, rep.poses((f.values for f in frames), [case.what] * len(frames), improve=improves(case.motion is not None))
 
 
 def _write_case(case: Case, out: Path, result, *, model=None, error: Exception | None = None, timings: dict, started: float | None = None) -> dict:

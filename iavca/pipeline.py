@@ -62,6 +62,13 @@ REST_SJ_SHARE = 0.5
 IMPROVE_SWEEPS = 10
 IMPROVE_EDGES = 1.0
 IMPROVE_SKIN_EDGES = 0.25
+
+
+def improves(is_motion: bool, asked: bool | None = None) -> bool:
+    """Whether frames end with the smoothing pass: ``asked`` if given, else for a pose and
+    not for a motion's frames (the pass costs seconds per frame)."""
+    return (not is_motion) if asked is None else bool(asked)
+
 #: The first pass (skin fixed) is kept short: what it leaves mostly needs the skin freed.
 FIRST_PASS = {"stages": 2, "iterations": 100}
 #: The passes that free the skin nodes of elements still inverted: (element rings, how far an
@@ -372,5 +379,4 @@ def reposition(avatar: FEModel | str | Path, pose: str | Mapping[str, float] | N
             frames, names = pose_frames(rep.skeleton, pose)[1], [pose]
         else:
             frames, names = [rep.skeleton.resolve(pose)], ["pose"]
-        smooth = motion is None if improve is None else improve
-        return list(rep.poses([f.values for f in frames], names, workers=workers, improve=smooth))
+        return list(rep.poses([f.values for f in frames], names, workers=workers, improve=improves(motion is not None, improve)))

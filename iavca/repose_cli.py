@@ -67,7 +67,7 @@ def cmd_repose(args: argparse.Namespace) -> int:
     from .io import write_model
     from .io.atomic import write_text_atomic
     from .io.xdmf_series import write_series
-    from .pipeline import prepare, stream_positions
+    from .pipeline import improves, prepare, stream_positions
     from .segment_cli import load_avatar
 
     if not args.pose and not args.motion:
@@ -93,8 +93,7 @@ def cmd_repose(args: argparse.Namespace) -> int:
                 bar.advance(task)
                 bar.refresh()
 
-            improve = (not is_motion) if args.improve is None else args.improve
-            frames = rep.poses((r.values for r in resolved), labels, workers=workers if is_motion else 1, improve=improve)
+            frames = rep.poses((r.values for r in resolved), labels, workers=workers if is_motion else 1, improve=improves(is_motion, args.improve))
             positions = stream_positions(frames, results, keep_positions=not is_motion, after=advance)
             if is_motion:
                 write_series(out / f"{name}.xdmf", model.tets, model.labels, times, positions, overwrite=True)

@@ -169,3 +169,10 @@ def test_reposition_in_one_call(tmp_path):
         iavca.reposition(model)
     with pytest.raises(InputError, match="expected a pose or a motion, got 'both'"):
         iavca.reposition(model, "sitting", motion=named_poses()["walking"])
+
+
+def test_poses_are_smoothed_by_default_and_motions_not():
+    from iavca.pipeline import improves
+
+    assert improves(is_motion=False) and not improves(is_motion=True)
+    assert improves(True, asked=True) and not improves(False, asked=False)
