@@ -21,6 +21,7 @@ import logging
 import time
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, replace
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -153,7 +154,7 @@ class Repositioner:
             shapes = self.assessor.moved(shapes, nodes, transforms, moved)
         smoothed = 0
         if improve:
-            improved = improve_frame(self.model.with_nodes(nodes), self.parts, self.edges_mm)
+            improved = improve_frame(self.model.with_nodes(nodes), self.parts, self.edges_mm, self.interfaces)
             moved = np.flatnonzero(np.any(improved != nodes, axis=1))
             shapes, nodes, smoothed = self.assessor.moved(shapes, improved, transforms, moved), improved, int(moved.size)
         if nodes is not deformed:
@@ -163,6 +164,15 @@ class Repositioner:
         if quality.n_inverted:
             log.warning("%s: %d inverted elements remain after repair", name or "frame", quality.n_inverted)
         return FrameResult(name, nodes, quality, inverted, time.perf_counter() - start, skin_moved, moves, smoothed)
+
+    @cached_property
+    def interfaces(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The avatar's interface faces for the smoothing pass (:func:`iavca.smoothing.interface_faces`
+        of its smoothing materials): found at the first smoothed pose, shared by the rest."""
+        from .avatars.anatomy import smoothing_materials
+        from .smoothing import interface_faces
+
+        return interface_faces(self.model.tets, smoothing_materials(self.model), self.model.n_nodes)
 
     def poses(self, frames_si, names, *, workers: int = 1, improve: bool = False) -> Iterator[FrameResult]:
         """:meth:`pose` of each frame of a motion, in order (``frames_si``: coordinate values
@@ -290,17 +300,18 @@ def repair_frame(posed: FEModel, parts: Parts, rest_mm: np.ndarray, edges_mm: np
     return result.nodes_mm, result.scaled_jacobians
 
 
-def improve_frame(posed: FEModel, parts: Parts, edges_mm: np.ndarray) -> np.ndarray:
+def improve_frame(posed: FEModel, parts: Parts, edges_mm: np.ndarray, interfaces: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """(N, 3) positions of a repaired frame after the smoothing pass (see ``IMPROVE_SWEEPS``):
     the free nodes of its elements below scaled Jacobian 0.2 moved where that raises them,
     bone nodes fixed, interface and skin nodes sliding along their surface, within
     ``IMPROVE_SKIN_EDGES`` (skin) or ``IMPROVE_EDGES`` of their mean edge length ``edges_mm``
-    (N,). A node moves only where the worst element around it gets better."""
+    (N,). A node moves only where the worst element around it gets better. ``interfaces``:
+    the mesh's :func:`iavca.smoothing.interface_faces` of its smoothing materials, if known."""
     from .avatars.anatomy import smoothing_materials
 
     skin = np.zeros(posed.n_nodes, bool)
     skin[posed.boundary_nodes] = True
-    normals = interface_normals(posed, materials=smoothing_materials(posed))
+    normals = interface_normals(posed, materials=smoothing_materials(posed), faces=interfaces)
     limit = edges_mm * np.where(skin, IMPROVE_SKIN_EDGES, IMPROVE_EDGES)
     return improve_quality(posed, parts.segmentation.node_is_bone, sweeps=IMPROVE_SWEEPS, normals=normals, n_random=8, max_move_mm=limit).nodes_mm
 

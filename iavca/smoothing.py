@@ -80,7 +80,8 @@ def interface_faces(tets: np.ndarray, labels: np.ndarray, n_nodes: int) -> tuple
     return faces[keep], labels[owner[keep]], other
 
 
-def interface_normals(model: FEModel, *, max_angle_deg: float = 35.0, materials: np.ndarray | None = None) -> np.ndarray:
+def interface_normals(model: FEModel, *, max_angle_deg: float = 35.0, materials: np.ndarray | None = None,
+                      faces: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """(N, 3) unit normals of the nodes that may slide along the one interface they lie on.
 
     Interfaces are the boundary and the faces between elements of different labels. A node on
@@ -90,9 +91,13 @@ def interface_normals(model: FEModel, *, max_angle_deg: float = 35.0, materials:
 
     :param materials: (M,) int per element, used instead of the labels to find interfaces
         (e.g. skin, fat and muscle as one material: their depth split is no surface).
+    :param faces: :func:`interface_faces` of these materials, if already found (they depend
+        on the topology only: every pose of one mesh shares them).
     """
-    labels = model.labels if materials is None else np.asarray(materials)
-    f, lo_label, hi_label = interface_faces(model.tets, labels, model.n_nodes)
+    if faces is None:
+        labels = model.labels if materials is None else np.asarray(materials)
+        faces = interface_faces(model.tets, labels, model.n_nodes)
+    f, lo_label, hi_label = faces
     # orient every face of one interface the same way: from the lower label to the higher
     flip = hi_label > lo_label
     pair = np.where(flip, lo_label * 1000 + hi_label, hi_label * 1000 + lo_label).astype(np.int64)

@@ -92,3 +92,10 @@ def test_interface_faces_are_the_boundary_and_the_faces_between_labels_once_each
             owner.setdefault((tuple(sorted(tet[k] for k in f)), int(model.labels[t])), t)
     toward = np.array([centroid[owner[(k, int(lab))]] for k, lab in zip(keys, label.tolist())])
     assert np.all(np.einsum("ij,ij->i", normal, p[:, 0] - toward) > 0)
+
+
+def test_interface_normals_from_known_faces_match_a_fresh_search():
+    model = make_model(3, jitter=0.1)
+    faces = interface_faces(model.tets, model.labels, model.n_nodes)
+    moved = model.with_nodes(model.nodes_mm + np.array([1.0, -2.0, 0.5]))  # the same mesh elsewhere: same faces
+    np.testing.assert_array_equal(interface_normals(moved, faces=faces), interface_normals(moved))
