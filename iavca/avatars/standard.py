@@ -45,9 +45,9 @@ from . import anatomy
 from .bodies import BodySpec, BodySurface, joint_centres
 from .caps import drop_caps
 from .makehuman import DM_TO_MM, MacroParameters, MakeHumanAssets
-from .swaps import swap_improve
 from .store import data_path, joint_node_sets, save
 from .surface import polydata, repair
+from .swaps import swap_improve
 
 log = logging.getLogger(__name__)
 
@@ -268,13 +268,13 @@ def build(res: Resolution, body: StandardBody | None = None, assets: MakeHumanAs
     n_skin = len(skin_v)
     fixed = np.zeros(len(nodes), bool)
     fixed[n_skin:n_skin + len(inserted)] = True  # the joint centres
+    pinned = fixed.copy()  # for the node moves: the skin too, unless clustered (its vertices are embedded after)
+    pinned[:n_skin] = res.skin_vertices == 0
     before = assess(_labelled(nodes, tets, regions, placed, res))
     for _ in range(res.improve_rounds):
         if res.swap_iterations:
             nodes, tets, regions = swap_improve(nodes, tets, regions, fixed, iterations=res.swap_iterations)
         model = _labelled(nodes, tets, regions, placed, res)
-        pinned = fixed.copy()
-        pinned[:n_skin] = res.skin_vertices == 0  # a clustered skin's vertices may slide along it: they are embedded after
         nodes = improve_quality(model, pinned, sweeps=res.smoothing_sweeps, normals=interface_normals(model, materials=regions)).nodes_mm
     model = _labelled(nodes, tets, regions, placed, res)
     after = assess(model)
