@@ -58,9 +58,9 @@ REST_SJ_SHARE = 0.5
 #: over the elements below scaled Jacobian 0.2 (most made poor by the pose where soft tissue
 #: is compressed): bone nodes fixed, nodes on a tissue interface or the skin sliding along it,
 #: no skin node farther than IMPROVE_SKIN_EDGES of its mean edge length and no other farther
-#: than IMPROVE_EDGES, IMPROVE_SWEEPS sweeps. It costs 2-6 s at standard resolution, so a
+#: than IMPROVE_EDGES, IMPROVE_SWEEPS sweeps. It costs 2-10 s at standard resolution, so a
 #: motion's frames skip it unless asked (``improve=True``, ``iavca repose --improve``).
-IMPROVE_SWEEPS = 10
+IMPROVE_SWEEPS = 30
 IMPROVE_EDGES = 1.0
 IMPROVE_SKIN_EDGES = 0.25
 

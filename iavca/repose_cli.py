@@ -145,7 +145,7 @@ def add_parser(sub) -> None:
                                                           "w, w+W, ..., each repair starting from the frame W before")
     p.add_argument("--improve", action=argparse.BooleanOptionalAction, default=None,
                    help="end the quality gate with a smoothing pass over the elements below scaled Jacobian 0.2 (default: for a pose, "
-                        "not for a motion's frames: 2-6 s each at standard resolution)")
+                        "not for a motion's frames: 2-10 s each at standard resolution)")
     p.add_argument("--k", action="store_true", help="also write each pose as an LS-DYNA split deck")
     p.add_argument("--no-png", action="store_true", help="no picture of each pose")
     p.add_argument("--strict", action="store_true", help="exit non-zero when a frame keeps inverted elements")
