@@ -5,7 +5,7 @@ from scipy.spatial import Delaunay
 from iavca.quality import volumes_and_scaled_jacobians
 from iavca.smoothing import interface_faces
 
-gmsh = pytest.importorskip("gmsh", reason="Gmsh is in the optional mesher extra (maintainers' rebuild of the standard anatomy)")
+gmsh = pytest.importorskip("gmsh", reason="Gmsh comes with the dev and mesher extras")
 
 
 def _delaunay_block(seed: int = 3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
