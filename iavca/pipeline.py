@@ -64,12 +64,6 @@ IMPROVE_SWEEPS = 30
 IMPROVE_EDGES = 1.0
 IMPROVE_SKIN_EDGES = 0.25
 
-
-def improves(is_motion: bool, asked: bool | None = None) -> bool:
-    """Whether frames end with the smoothing pass: ``asked`` if given, else for a pose and
-    not for a motion's frames (the pass costs seconds per frame)."""
-    return (not is_motion) if asked is None else bool(asked)
-
 #: The first pass (skin fixed) is kept short: what it leaves mostly needs the skin freed.
 FIRST_PASS = {"stages": 2, "iterations": 100}
 #: The passes that free the skin nodes of elements still inverted: (element rings, how far an
@@ -169,10 +163,7 @@ class Repositioner:
     def interfaces(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The avatar's interface faces for the smoothing pass (:func:`iavca.smoothing.interface_faces`
         of its smoothing materials): found at the first smoothed pose, shared by the rest."""
-        from .avatars.anatomy import smoothing_materials
-        from .smoothing import interface_faces
-
-        return interface_faces(self.model.tets, smoothing_materials(self.model), self.model.n_nodes)
+        return smoothing_interfaces(self.model)
 
     def poses(self, frames_si, names, *, workers: int = 1, improve: bool = False) -> Iterator[FrameResult]:
         """:meth:`pose` of each frame of a motion, in order (``frames_si``: coordinate values
@@ -306,14 +297,30 @@ def improve_frame(posed: FEModel, parts: Parts, edges_mm: np.ndarray, interfaces
     bone nodes fixed, interface and skin nodes sliding along their surface, within
     ``IMPROVE_SKIN_EDGES`` (skin) or ``IMPROVE_EDGES`` of their mean edge length ``edges_mm``
     (N,). A node moves only where the worst element around it gets better. ``interfaces``:
-    the mesh's :func:`iavca.smoothing.interface_faces` of its smoothing materials, if known."""
-    from .avatars.anatomy import smoothing_materials
-
+    the mesh's :func:`smoothing_interfaces`, if known."""
+    if interfaces is None:
+        interfaces = smoothing_interfaces(posed)
     skin = np.zeros(posed.n_nodes, bool)
     skin[posed.boundary_nodes] = True
-    normals = interface_normals(posed, materials=smoothing_materials(posed), faces=interfaces)
+    normals = interface_normals(posed, faces=interfaces)
     limit = edges_mm * np.where(skin, IMPROVE_SKIN_EDGES, IMPROVE_EDGES)
     return improve_quality(posed, parts.segmentation.node_is_bone, sweeps=IMPROVE_SWEEPS, normals=normals, n_random=8, max_move_mm=limit).nodes_mm
+
+
+def smoothing_interfaces(model: FEModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`iavca.smoothing.interface_faces` of ``model``'s smoothing materials
+    (:func:`iavca.avatars.anatomy.smoothing_materials`): the surfaces the smoothing pass's nodes
+    slide along. They depend on the topology only."""
+    from .avatars.anatomy import smoothing_materials
+    from .smoothing import interface_faces
+
+    return interface_faces(model.tets, smoothing_materials(model), model.n_nodes)
+
+
+def improves(is_motion: bool, asked: bool | None = None) -> bool:
+    """Whether frames end with the smoothing pass: ``asked`` if given, else for a pose and
+    not for a motion's frames (the pass costs seconds per frame)."""
+    return (not is_motion) if asked is None else bool(asked)
 
 
 def avatar_mass_kg(model: FEModel) -> float:
