@@ -144,3 +144,13 @@ def test_a_resolution_labels_thin_tissues_as_regions_at_least_its_minimum_radius
     assert anatomy.label_regions(labels, centroids, [cord], soft_label=3, also=("Spinal_cord",)).tolist() == [41, 3, 3]
     assert anatomy.label_regions(labels, centroids, [cord], soft_label=3, also=("Spinal_cord",), min_radius_mm=8.0).tolist() == [41, 41, 3]
     assert anatomy.labels_only_tissues(("Spinal_cord",)) == {"Spinal_cord": 41, "Thoracic_cavity": 54}
+
+
+def test_a_resolution_naming_an_unknown_labelled_tissue_is_refused():
+    from iavca.avatars.standard import resolution, resolutions
+    from iavca.errors import InputError
+
+    assert resolution("small").labels_only == ("Spinal_cord",)
+    table = {"coarse": {**{k: v for k, v in vars(resolution("small")).items() if k != "name"}, "labels_only": ["Spinal_chord"]}}
+    with pytest.raises(InputError, match="field coarse.labels_only: expected tissue names of tissues.toml, got 'Spinal_chord'"):
+        resolutions(table)

@@ -37,7 +37,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..data import package_toml
-from ..errors import OptionalDependencyError, pick
+from ..errors import InputError, OptionalDependencyError, pick
 from ..model import FEModel
 from ..quality import assess
 from ..smoothing import improve_quality, interface_normals
@@ -77,8 +77,16 @@ class Resolution:
         object.__setattr__(self, "labels_only", tuple(self.labels_only))
 
 
-def resolutions() -> dict[str, Resolution]:
-    return {name: Resolution(name=name, **values) for name, values in package_toml("iavca.avatars", "resolutions.toml").items()}
+def resolutions(table: dict | None = None) -> dict[str, Resolution]:
+    """Every resolution of ``resolutions.toml`` (or of ``table``, parsed the same way)."""
+    table = package_toml("iavca.avatars", "resolutions.toml") if table is None else table
+    tissues = set(anatomy.label_ids())
+    for name, values in table.items():
+        unknown = sorted(set(values.get("labels_only", ())) - tissues)
+        if unknown:
+            raise InputError("a resolution's labels_only names no tissue", path="iavca/avatars/resolutions.toml", field=f"{name}.labels_only",
+                             expected="tissue names of tissues.toml", actual=", ".join(unknown))
+    return {name: Resolution(name=name, **values) for name, values in table.items()}
 
 
 def resolution(name: str) -> Resolution:
