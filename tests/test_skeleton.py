@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-import filecmp
 import logging
+import re
 from pathlib import Path
 
 import numpy as np
@@ -33,9 +33,18 @@ def test_template_loads_in_opensim():
     assert (model.getNumBodies(), model.getNumJoints(), model.getNumCoordinates(), model.getConstraintSet().getSize()) == (27, 27, 58, 12)
 
 
+NUMBER = re.compile(r"[-+]?(?:\d+\.\d*|\.\d+|\d+)(?:[eE][-+]?\d+)?")
+
+
 def test_committed_template_is_the_build_script_output(tmp_path):
+    """The same text, numbers equal to 1e-12 mm/rad (numpy releases differ in the last digit
+    of a normalized axis)."""
     out = write_template(ROOT / "skeletons" / "template.toml", tmp_path / "t.osim")
-    assert filecmp.cmp(out, template_path(), shallow=False), "skeletons/iavca_template.osim is stale: run skeletons/build_template.py"
+    built, committed = (Path(p).read_text() for p in (out, template_path()))
+    stale = "skeletons/iavca_template.osim is stale: run skeletons/build_template.py"
+    assert NUMBER.split(built) == NUMBER.split(committed), stale
+    a, b = (np.array([float(x) for x in NUMBER.findall(t)]) for t in (built, committed))
+    assert a.shape == b.shape and np.allclose(a, b, rtol=1e-12, atol=1e-12), stale
 
 
 def test_coordinate_names_follow_opensim_full_body_models(skeleton):
