@@ -29,7 +29,7 @@ import numpy as np
 from .errors import InputError
 from .model import FEModel
 from .parts import Parts, parts_for
-from .pose_quality import PoseAssessor, PoseQuality, PoseShapes
+from .pose_quality import RIGID_TOL_MM, PoseAssessor, PoseQuality, PoseShapes
 from .posemap import PoseMapper
 from .quality import scaled_jacobians
 from .relaxation import InteriorRelaxer
@@ -72,6 +72,13 @@ IMPROVE_SKIN_EDGES = 0.25
 #: female_small: 1.2-3.4 %), not walking or running (0.1-0.3 %), where the relaxation changed
 #: the share by at most 0.01 point for 5-7 s a pose.
 RELAX_ABOVE_NEW_POOR = 0.005
+#: Relaxations per pose with the skin of the transition regions free, at most: the first, and
+#: again with the soft nodes it pushed into bone and their neighbours held where they were;
+#: then one with all of the skin held (:meth:`Repositioner._relax`).
+RELAX_ROUNDS = 2
+#: The volume restoration is tried this many times at most, each time holding still the soft
+#: nodes it pushed into bone (:meth:`Repositioner._restore_volume`).
+RESTORE_TRIES = 3
 
 #: The first pass (skin fixed) is kept short: what it leaves mostly needs the skin freed.
 FIRST_PASS = {"stages": 2, "iterations": 100}
@@ -185,43 +192,118 @@ class Repositioner:
         nodes, shapes = self._relax(nodes, shapes, transforms)
         zones, bulge = (), None
         if restore_volume:
-            restored = self.volume_restorer.restore(nodes, shapes.scaled_jacobians)
-            bulge, zones = restored.nodes_mm - nodes, restored.zones
-            shapes = self.assessor.moved(shapes, restored.nodes_mm, transforms, np.flatnonzero(np.any(bulge != 0.0, axis=1)))
-            nodes = restored.nodes_mm
+            nodes, shapes, zones, bulge = self._restore_volume(nodes, shapes, transforms)
         improved = improve_frame(self.model.with_nodes(nodes), self.parts, self.edges_mm, self.interfaces)
-        moved = np.flatnonzero(np.any(improved != nodes, axis=1))
-        return improved, self.assessor.moved(shapes, improved, transforms, moved), int(moved.size), zones, bulge
+        trial = self.assessor.moved(shapes, improved, transforms, np.flatnonzero(np.any(improved != nodes, axis=1)))
+        pushed = self._pushed_into_bone(nodes, shapes, improved, trial, transforms)
+        if pushed.size:
+            log.warning("the smoothing pass pushed %d soft nodes into bone: left out", pushed.size)
+            return nodes, shapes, 0, zones, bulge
+        return improved, trial, int(np.count_nonzero(np.any(improved != nodes, axis=1))), zones, bulge
+
+    def _restore_volume(self, nodes: np.ndarray, shapes: PoseShapes, transforms) -> tuple[np.ndarray, PoseShapes, tuple[ZoneChange, ...], np.ndarray | None]:
+        """(N, 3) positions with the soft tissue's volume restored (:mod:`iavca.volume`), their
+        shapes, what each region's restoration did and (N, 3) its offsets. Soft nodes it pushes
+        into bone are held still and the volume restored again, up to ``RESTORE_TRIES`` times;
+        then it is left out (the positions given, no regions, offsets None)."""
+        hold = np.zeros(0, np.int64)
+        for _ in range(RESTORE_TRIES):
+            restored = self.volume_restorer.restore(nodes, shapes.scaled_jacobians, hold)
+            trial = self.assessor.moved(shapes, restored.nodes_mm, transforms, np.flatnonzero(np.any(restored.nodes_mm != nodes, axis=1)))
+            pushed = self._pushed_into_bone(nodes, shapes, restored.nodes_mm, trial, transforms)
+            if not pushed.size:
+                return restored.nodes_mm, trial, restored.zones, restored.nodes_mm - nodes
+            hold = np.union1d(hold, pushed)
+            log.info("the volume restoration pushed %d soft nodes into bone: holding them", pushed.size)
+        log.warning("the volume restoration pushed soft nodes into bone %d times: left out", RESTORE_TRIES)
+        return nodes, shapes, (), None
+
+    def _pushed_into_bone(self, nodes: np.ndarray, shapes: PoseShapes, after: np.ndarray, after_shapes: PoseShapes, transforms) -> np.ndarray:
+        """(K,) the soft nodes inside bone at ``after`` (N, 3) that were not at ``nodes`` (N, 3)
+        (both with their shapes): a skinned mesh has no contact, and in a squat the belly's skin
+        lies on the flexed thigh, near its femur."""
+        test = self.assessor.bone_test
+        return np.setdiff1d(test.inside(after, transforms, after_shapes.deviation <= RIGID_TOL_MM),
+                            test.inside(nodes, transforms, shapes.deviation <= RIGID_TOL_MM))
 
     def _relax(self, nodes: np.ndarray, shapes: PoseShapes, transforms) -> tuple[np.ndarray, PoseShapes]:
-        """(N, 3) positions and their shapes after the soft tissue's interior is relaxed
-        (:mod:`iavca.relaxation`) and whatever that inverted is repaired (:func:`repair_frame`);
-        the positions given if that does not leave fewer elements below the assessor's scaled
-        Jacobian threshold (0.2) with none inverted, or if no more than
-        ``RELAX_ABOVE_NEW_POOR`` of them are newly below it."""
+        """(N, 3) positions and their shapes after the soft tissue is relaxed
+        (:mod:`iavca.relaxation`, the skin of the transition regions free: :meth:`relaxation_free`)
+        and whatever that inverted is repaired (:func:`repair_frame`). If that leaves soft nodes
+        inside a bone of another segment (belly skin pushed into the flexed thigh's femur: a
+        skinned mesh has no contact), they and their neighbours are held where they were and
+        the tissue relaxed again, ``RELAX_ROUNDS`` - 1 times, and then once more with all of
+        the skin held (:meth:`tissue_relaxer`). Returns the positions given if the result does
+        not leave fewer elements below the assessor's scaled Jacobian threshold (0.2) with none
+        inverted and no soft node pushed into bone, or if no more than ``RELAX_ABOVE_NEW_POOR``
+        of the elements are newly below it."""
         threshold = self.assessor.sj_threshold
         new_poor = (shapes.scaled_jacobians < threshold) & (self.assessor.rest_shapes.scaled_jacobians >= threshold)
         if np.count_nonzero(new_poor) <= RELAX_ABOVE_NEW_POOR * len(new_poor):
             return nodes, shapes
-        relaxed = self.interior_relaxer.relax(nodes)
+        relaxer, held = self.interior_relaxer, np.zeros(0, np.int64)
+        for attempt in range(RELAX_ROUNDS + 1):
+            relaxed, trial = self._relaxed(relaxer, nodes, shapes, transforms)
+            pushed = self._pushed_into_bone(nodes, shapes, relaxed, trial, transforms)
+            if not pushed.size or attempt == RELAX_ROUNDS:
+                break
+            if attempt + 1 < RELAX_ROUNDS:
+                held = np.union1d(held, self.model.tets[self.model.node_elements.of_many(pushed)].ravel())  # with their neighbours
+                log.info("interior relaxation pushed %d soft nodes into bone: relaxing again with %d held", pushed.size, held.size)
+                free = self.relaxation_free.copy()
+                free[held] = False
+                relaxer = InteriorRelaxer.fit(self.model, free)
+            else:
+                log.info("interior relaxation pushed %d soft nodes into bone: relaxing again with the skin held", pushed.size)
+                relaxer = self.tissue_relaxer
+        before, after = (np.count_nonzero(s.scaled_jacobians < threshold) for s in (shapes, trial))
+        kept = not np.any(trial.scaled_jacobians <= 0.0) and after < before and not pushed.size
+        log.info("interior relaxation: %d -> %d elements below %g, %d soft nodes pushed into bone (%s)", before, after, threshold, pushed.size,
+                 "kept" if kept else "dropped")
+        return (relaxed, trial) if kept else (nodes, shapes)
+
+    def _relaxed(self, relaxer: InteriorRelaxer, nodes: np.ndarray, shapes: PoseShapes, transforms) -> tuple[np.ndarray, PoseShapes]:
+        """(N, 3) positions and their shapes after ``relaxer`` and then the repair of whatever
+        it inverted (:func:`repair_frame`)."""
+        relaxed = relaxer.relax(nodes)
         trial = self.assessor.moved(shapes, relaxed, transforms, np.flatnonzero(np.any(relaxed != nodes, axis=1)))
         if np.any(trial.scaled_jacobians < self.repair_below):
             repaired, _ = repair_frame(self.model.with_nodes(relaxed), self.parts, self.model.nodes_mm, self.edges_mm, sj=trial.scaled_jacobians,
                                        below=self.repair_below)
             trial = self.assessor.moved(trial, repaired, transforms, np.flatnonzero(np.any(repaired != relaxed, axis=1)))
             relaxed = repaired
-        before, after = (np.count_nonzero(s.scaled_jacobians < threshold) for s in (shapes, trial))
-        kept = not np.any(trial.scaled_jacobians <= 0.0) and after < before
-        log.info("interior relaxation: %d -> %d elements below %g (%s)", before, after, threshold, "kept" if kept else "dropped")
-        return (relaxed, trial) if kept else (nodes, shapes)
+        return relaxed, trial
+
+    @cached_property
+    def relaxation_free(self) -> np.ndarray:
+        """(N,) bool, read-only: the nodes the interior relaxation moves (:meth:`_relax`): soft
+        tissue off the tissue interfaces (organ surfaces stay where the deformer put them) and
+        off the skin, except the skin of the transition regions, which gives way where
+        skinning squeezed the tissue below it (the buttocks and the front of the hip in
+        sitting)."""
+        free = ~self.parts.segmentation.node_is_bone
+        transition = np.zeros(self.model.n_nodes, bool)
+        transition[self.model.tets[self.parts.element_region >= 0]] = True
+        skin = np.zeros(self.model.n_nodes, bool)
+        skin[self.model.boundary_nodes] = True
+        free[skin & ~transition] = False
+        faces, _, other = self.interfaces
+        free[faces[other >= 0]] = False  # the faces between two materials
+        free.flags.writeable = False
+        return free
 
     @cached_property
     def interior_relaxer(self) -> InteriorRelaxer:
-        """The avatar's :class:`iavca.relaxation.InteriorRelaxer` over its soft-tissue nodes off
-        the skin and the tissue interfaces, fitted at its first finished pose."""
-        free = ~self.parts.segmentation.node_is_bone
+        """The avatar's :class:`iavca.relaxation.InteriorRelaxer` over :meth:`relaxation_free`,
+        fitted at its first relaxed pose."""
+        return InteriorRelaxer.fit(self.model, self.relaxation_free)
+
+    @cached_property
+    def tissue_relaxer(self) -> InteriorRelaxer:
+        """The avatar's :class:`iavca.relaxation.InteriorRelaxer` with all of the skin held: the
+        last resort of :meth:`_relax`, fitted when first needed."""
+        free = self.relaxation_free.copy()
         free[self.model.boundary_nodes] = False
-        free[np.unique(self.interfaces[0])] = False
         return InteriorRelaxer.fit(self.model, free)
 
     @cached_property

@@ -151,8 +151,13 @@ class BoneInsideTest:
         self.inside_at_rest = {s: self.members[s][locator.contains(rest_soft[self.members[s]])] for s, locator in self.locators.items()}
 
     def count(self, deformed_mm: np.ndarray, transforms: SegmentTransforms, rigid: np.ndarray | None = None) -> int:
-        """Soft nodes of ``deformed_mm`` (N, 3) strictly inside a bone element, the bones posed
-        by ``transforms``.
+        """How many soft nodes of ``deformed_mm`` (N, 3) are strictly inside a bone element, the
+        bones posed by ``transforms`` (``rigid`` as :meth:`inside`)."""
+        return int(self.inside(deformed_mm, transforms, rigid).size)
+
+    def inside(self, deformed_mm: np.ndarray, transforms: SegmentTransforms, rigid: np.ndarray | None = None) -> np.ndarray:
+        """(K,) indices of the soft nodes of ``deformed_mm`` (N, 3) strictly inside a bone
+        element, the bones posed by ``transforms``, in increasing order.
 
         :param rigid: (N,) bool, nodes known to move exactly with their own segment's transform
             (:meth:`PoseAssessor.deviations` within ``RIGID_TOL_MM``): they keep their rest relation to that
@@ -176,7 +181,7 @@ class BoneInsideTest:
             inside[at_rest[with_own[at_rest]]] = True
         if len(self.mixed):
             inside |= points_in_tets(points, deformed_mm, self.mixed)
-        return int(inside.sum())
+        return self.soft[inside]
 
 
 @dataclass(frozen=True)

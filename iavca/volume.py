@@ -188,16 +188,20 @@ class VolumeRestorer:
         self.bone = segmentation.node_is_bone
         self.zones = fit_zones(model, segmentation, element_region)
 
-    def restore(self, nodes_mm: np.ndarray, sj: np.ndarray) -> Restored:
+    def restore(self, nodes_mm: np.ndarray, sj: np.ndarray, hold: np.ndarray | None = None) -> Restored:
         """Positions (N, 3) mm of a frame (after the repair) with each region's volume restored.
 
         :param sj: (M,) the frame's scaled Jacobians (the guard's reference).
+        :param hold: (K,) indices of more nodes to hold still (the skin's offset fades around
+            them as around the nodes of poor elements).
         """
         out = np.array(nodes_mm, dtype=np.float64)
         sj = np.asarray(sj, dtype=np.float64)  # the guard compares with these, whatever earlier regions did
         normals = skin_normals(out, self.faces)
         held = self.bone.copy()
         held[np.unique(self.tets[sj < HOLD_SJ])] = True
+        if hold is not None:
+            held[hold] = True
         changes = []
         for zone in self.zones:
             volume = float(volumes_and_scaled_jacobians(out, self.tets, zone.elements)[0].sum())

@@ -67,18 +67,50 @@ def sitting(tmp_path_factory):
 
 
 def test_the_finishing_pass_keeps_a_relaxation_only_when_it_is_better(sitting):
-    """The repaired sitting's interior relaxed (and repaired again where that inverted
-    elements): fewer elements below 0.2, none inverted, bones where they were; the relaxer frees
-    no bone or skin node."""
+    """The repaired sitting relaxed (and repaired again where that inverted elements): fewer
+    elements below 0.2, none inverted, no soft node pushed into bone, bones where they were;
+    the relaxer frees no bone node, no node between two materials and of the skin only that
+    of the transition regions."""
     rep, nodes, shapes, transforms = sitting
     relaxed, after = rep._relax(nodes, shapes, transforms)
     below = rep.assessor.sj_threshold
     n_before, n_after = (np.count_nonzero(s.scaled_jacobians < below) for s in (shapes, after))
-    assert n_after < n_before and np.all(after.scaled_jacobians > 0)  # measured: 2,897 -> 2,885 of 66,186
+    assert n_after < n_before and np.all(after.scaled_jacobians > 0)  # measured: 2,897 -> 2,673 of 66,186 (2,885 with the skin held)
+    assert rep.assessor.bone_test.count(relaxed, transforms) == rep.assessor.bone_test.count(nodes, transforms)
     bone = rep.parts.segmentation.node_is_bone
     assert np.array_equal(relaxed[bone], nodes[bone])
-    relaxer = rep.interior_relaxer
-    assert not bone[relaxer.free].any() and not np.isin(relaxer.free, rep.model.boundary_nodes).any()
+    free = rep.relaxation_free
+    assert not bone[free].any() and free.sum() == rep.interior_relaxer.free.size
+    faces, _, other = rep.interfaces
+    assert not free[faces[other >= 0]].any()
+    skin = np.zeros(rep.model.n_nodes, bool)
+    skin[rep.model.boundary_nodes] = True
+    transition = np.zeros(rep.model.n_nodes, bool)
+    transition[rep.model.tets[rep.parts.element_region >= 0]] = True
+    assert free[skin].any() and not free[skin & ~transition].any()
+    assert not np.isin(rep.tissue_relaxer.free, rep.model.boundary_nodes).any()
+
+
+def test_soft_nodes_pushed_into_bone_are_held_and_the_tissue_relaxed_again(sitting, monkeypatch):
+    """A relaxation that leaves a soft node inside bone is redone with that node and its
+    neighbours held where they were; one that keeps pushing nodes into bone is dropped."""
+    rep, nodes, shapes, transforms = sitting
+    test = rep.assessor.bone_test
+    real = test.inside
+    victim = int(np.flatnonzero(rep.relaxation_free & ~np.isin(np.arange(rep.model.n_nodes), rep.model.boundary_nodes))[0])
+
+    def moved_victim_inside(positions, *args):  # the victim counts as in bone wherever it moved
+        found = real(positions, *args)
+        return np.union1d(found, [victim]) if np.any(positions[victim] != nodes[victim]) else found
+
+    monkeypatch.setattr(test, "inside", moved_victim_inside)
+    relaxed, after = rep._relax(nodes, shapes, transforms)
+    assert relaxed is not nodes and np.array_equal(relaxed[victim], nodes[victim])
+    assert np.count_nonzero(after.scaled_jacobians < 0.2) < np.count_nonzero(shapes.scaled_jacobians < 0.2)
+
+    monkeypatch.setattr(test, "inside", lambda positions, *args: np.union1d(real(positions, *args), [victim]) if positions is not nodes else real(positions, *args))
+    relaxed, after = rep._relax(nodes, shapes, transforms)
+    assert relaxed is nodes and after is shapes
 
 
 def test_a_frame_with_few_newly_poor_elements_is_not_relaxed(sitting):
