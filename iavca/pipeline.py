@@ -243,7 +243,9 @@ class Repositioner:
             return nodes, shapes
         relaxer, held = self.interior_relaxer, np.zeros(0, np.int64)
         for attempt in range(RELAX_ROUNDS + 1):
-            relaxed, trial = self._relaxed(relaxer, nodes, shapes, transforms)
+            relaxed = relaxer.relax(nodes)  # then the repair of what it inverted (which also lifts nodes out of bone)
+            relaxed, trial = self._repaired(relaxed, self.assessor.moved(shapes, relaxed, transforms, np.flatnonzero(np.any(relaxed != nodes, axis=1))),
+                                            transforms)
             pushed = self._pushed_into_bone(nodes, shapes, relaxed, trial, transforms)
             if not pushed.size or attempt == RELAX_ROUNDS:
                 break
@@ -262,17 +264,14 @@ class Repositioner:
                  "kept" if kept else "dropped")
         return (relaxed, trial) if kept else (nodes, shapes)
 
-    def _relaxed(self, relaxer: InteriorRelaxer, nodes: np.ndarray, shapes: PoseShapes, transforms) -> tuple[np.ndarray, PoseShapes]:
-        """(N, 3) positions and their shapes after ``relaxer`` and then the repair of whatever
-        it inverted (:func:`repair_frame`)."""
-        relaxed = relaxer.relax(nodes)
-        trial = self.assessor.moved(shapes, relaxed, transforms, np.flatnonzero(np.any(relaxed != nodes, axis=1)))
-        if np.any(trial.scaled_jacobians < self.repair_below):
-            repaired, _ = repair_frame(self.model.with_nodes(relaxed), self.parts, self.model.nodes_mm, self.edges_mm, sj=trial.scaled_jacobians,
-                                       below=self.repair_below)
-            trial = self.assessor.moved(trial, repaired, transforms, np.flatnonzero(np.any(repaired != relaxed, axis=1)))
-            relaxed = repaired
-        return relaxed, trial
+    def _repaired(self, nodes: np.ndarray, shapes: PoseShapes, transforms) -> tuple[np.ndarray, PoseShapes]:
+        """(N, 3) positions ``nodes`` (with their shapes) after the repair (:func:`repair_frame`)
+        of their elements below the repair's thresholds, and their shapes."""
+        if not np.any(shapes.scaled_jacobians < self.repair_below):
+            return nodes, shapes
+        repaired, _ = repair_frame(self.model.with_nodes(nodes), self.parts, self.model.nodes_mm, self.edges_mm, sj=shapes.scaled_jacobians,
+                                   below=self.repair_below)
+        return repaired, self.assessor.moved(shapes, repaired, transforms, np.flatnonzero(np.any(repaired != nodes, axis=1)))
 
     @cached_property
     def relaxation_free(self) -> np.ndarray:

@@ -109,3 +109,19 @@ def test_the_offset_size_gives_the_lost_volume_exactly():
     np.testing.assert_array_equal(restored.nodes_mm[bone], squeezed[bone])
     moved = np.flatnonzero(np.any(restored.nodes_mm != squeezed, axis=1))
     assert moved.size and np.isin(moved, zone.nodes).all()
+
+
+def test_nodes_asked_to_hold_stay_and_the_skin_around_them_fades(squatting):
+    """``hold``: the nodes given stay where they are (the pipeline holds those a restoration
+    pushed into bone) and the skin's offset fades to nothing around them (within TAPER_MM)."""
+    from iavca.volume import TAPER_MM
+
+    rep, nodes, sj = squatting
+    free = rep.volume_restorer.restore(nodes, sj)
+    skin = rep.model.boundary_nodes
+    moved = skin[np.linalg.norm(free.nodes_mm[skin] - nodes[skin], axis=1) > 1.0]
+    hold = moved[:5]
+    held = rep.volume_restorer.restore(nodes, sj, hold)
+    np.testing.assert_array_equal(held.nodes_mm[hold], nodes[hold])
+    near = skin[np.linalg.norm(nodes[skin][:, None] - nodes[hold][None], axis=2).min(axis=1) < 0.2 * TAPER_MM]
+    assert np.linalg.norm(held.nodes_mm[near] - nodes[near], axis=1).max() < np.linalg.norm(free.nodes_mm[near] - nodes[near], axis=1).max()
