@@ -14,13 +14,14 @@ deformations", SIGGRAPH 2010):
 alternating the best rotation R_t of each element (the polar factor of F_t, by Higham's
 scaled Newton iteration, :func:`nearest_rotations`) and the positions of the free nodes for
 those rotations (one sparse linear solve with the rest mesh's stiffness matrix, factored once
-per avatar). Bones, skin and the tissue interfaces (organ
-surfaces) stay where they are. Tissue that moved rigidly with a segment is already at the
-energy's minimum; the transition regions relax, and the tissue next to them may give way too
-(all soft nodes free: on the standard female_small sitting 0.96-0.97 % of the elements end below
-scaled Jacobian 0.2, 1.00 % with only the transition regions' nodes free). The energy does not
-keep elements from inverting: the pipeline repairs what it inverts and keeps the result only
-if it is better (:meth:`iavca.pipeline.Repositioner.pose`).
+per avatar). The nodes that are not free stay where they are: the pipeline frees the soft
+tissue off the tissue interfaces (organ surfaces) and the skin of the transition regions
+(:meth:`iavca.pipeline.Repositioner.relaxation_free`). Tissue that moved rigidly with a
+segment is already at the energy's minimum; the transition regions relax, and the tissue next
+to them may give way too. The energy does not keep elements from inverting, nor tissue out of
+the bones of other segments (there is no contact): the pipeline repairs what it inverts, holds
+what it pushes into bone and keeps the result only if it is better
+(:meth:`iavca.pipeline.Repositioner._relax`).
 """
 
 from __future__ import annotations

@@ -147,12 +147,14 @@ def add_parser(sub) -> None:
                                                           "a 2-core machine two processes ran slower than one); worker w of W takes frames "
                                                           "w, w+W, ..., each repair starting from the frame W before")
     p.add_argument("--improve", action=argparse.BooleanOptionalAction, default=None,
-                   help="end the quality gate with the finishing pass: the soft tissue's interior relaxed as rigidly as possible, "
+                   help="end the quality gate with the finishing pass: where a joint flexes deeply, the soft tissue relaxed as "
+                        "rigidly as possible (the skin of the joints' bands gives way where the tissue below it is squeezed), "
                         "the soft-tissue volume each joint's band lost given back (the skin bulges), then smoothing of the elements "
-                        "below scaled Jacobian 0.2 (default: for a pose, not for a motion's frames: it adds 3-30 s to a pose at standard resolution)")
+                        "below scaled Jacobian 0.2 (default: for a pose, not for a motion's frames: it adds 3-100 s to a pose at "
+                        "standard resolution, the most to a squat)")
     p.add_argument("--volume", action=argparse.BooleanOptionalAction, default=True,
                    help="in the finishing pass, give back the soft-tissue volume each joint's band lost (default; --no-volume: "
-                        "relaxation and smoothing only, the skin stays where skinning and the repair put it)")
+                        "relaxation and smoothing only, no bulge)")
     p.add_argument("--k", action="store_true", help="also write each pose as an LS-DYNA split deck")
     p.add_argument("--no-png", action="store_true", help="no picture of each pose")
     p.add_argument("--strict", action="store_true", help="exit non-zero when a frame keeps inverted elements")
