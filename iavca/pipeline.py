@@ -73,12 +73,17 @@ IMPROVE_SKIN_EDGES = 0.25
 #: the share by at most 0.01 point for 5-7 s a pose.
 RELAX_ABOVE_NEW_POOR = 0.005
 #: Relaxations per pose with the skin of the transition regions free, at most: the first, and
-#: again with the soft nodes it pushed into bone and their neighbours held where they were;
-#: then one with all of the skin held (:meth:`Repositioner._relax`).
+#: again with the soft nodes it pushed into bone held where they were, with HOLD_RINGS rings
+#: of nodes around them; then one with all of the skin held (:meth:`Repositioner._relax`).
+#: (One ring held: male_average's squat pushed 2 nodes again and ended with the skin held,
+#: 2.73 % below scaled Jacobian 0.2; three rings: kept, 2.17 %.)
 RELAX_ROUNDS = 2
+HOLD_RINGS = 3
 #: The volume restoration is tried this many times at most, each time holding still the soft
 #: nodes it pushed into bone (:meth:`Repositioner._restore_volume`).
 RESTORE_TRIES = 3
+#: The same for the smoothing pass (:meth:`Repositioner._finish`).
+SMOOTH_TRIES = 3
 
 #: The first pass (skin fixed) is kept short: what it leaves mostly needs the skin freed.
 FIRST_PASS = {"stages": 2, "iterations": 100}
@@ -193,13 +198,17 @@ class Repositioner:
         zones, bulge = (), None
         if restore_volume:
             nodes, shapes, zones, bulge = self._restore_volume(nodes, shapes, transforms)
-        improved = improve_frame(self.model.with_nodes(nodes), self.parts, self.edges_mm, self.interfaces)
-        trial = self.assessor.moved(shapes, improved, transforms, np.flatnonzero(np.any(improved != nodes, axis=1)))
-        pushed = self._pushed_into_bone(nodes, shapes, improved, trial, transforms)
-        if pushed.size:
-            log.warning("the smoothing pass pushed %d soft nodes into bone: left out", pushed.size)
-            return nodes, shapes, 0, zones, bulge
-        return improved, trial, int(np.count_nonzero(np.any(improved != nodes, axis=1))), zones, bulge
+        hold = np.zeros(0, np.int64)
+        for _ in range(SMOOTH_TRIES):
+            improved = improve_frame(self.model.with_nodes(nodes), self.parts, self.edges_mm, self.interfaces, hold=hold)
+            trial = self.assessor.moved(shapes, improved, transforms, np.flatnonzero(np.any(improved != nodes, axis=1)))
+            pushed = self._pushed_into_bone(nodes, shapes, improved, trial, transforms)
+            if not pushed.size:
+                return improved, trial, int(np.count_nonzero(np.any(improved != nodes, axis=1))), zones, bulge
+            hold = np.union1d(hold, pushed)
+            log.info("the smoothing pass pushed %d soft nodes into bone: holding them", pushed.size)
+        log.warning("the smoothing pass pushed soft nodes into bone %d times: left out", SMOOTH_TRIES)
+        return nodes, shapes, 0, zones, bulge
 
     def _restore_volume(self, nodes: np.ndarray, shapes: PoseShapes, transforms) -> tuple[np.ndarray, PoseShapes, tuple[ZoneChange, ...], np.ndarray | None]:
         """(N, 3) positions with the soft tissue's volume restored (:mod:`iavca.volume`), their
@@ -229,40 +238,46 @@ class Repositioner:
     def _relax(self, nodes: np.ndarray, shapes: PoseShapes, transforms) -> tuple[np.ndarray, PoseShapes]:
         """(N, 3) positions and their shapes after the soft tissue is relaxed
         (:mod:`iavca.relaxation`, the skin of the transition regions free: :meth:`relaxation_free`)
-        and whatever that inverted is repaired (:func:`repair_frame`). If that leaves soft nodes
-        inside a bone of another segment (belly skin pushed into the flexed thigh's femur: a
-        skinned mesh has no contact), they and their neighbours are held where they were and
-        the tissue relaxed again, ``RELAX_ROUNDS`` - 1 times, and then once more with all of
-        the skin held (:meth:`tissue_relaxer`). Returns the positions given if the result does
-        not leave fewer elements below the assessor's scaled Jacobian threshold (0.2) with none
-        inverted and no soft node pushed into bone, or if no more than ``RELAX_ABOVE_NEW_POOR``
-        of the elements are newly below it."""
+        and whatever that inverted is repaired (:func:`repair_frame`). The result is kept if it
+        leaves fewer elements below the assessor's scaled Jacobian threshold (0.2), none
+        inverted and no soft node inside a bone of another segment that was not (a skinned
+        mesh has no contact: the relaxation pushes belly skin into the flexed thigh's femur).
+        If it pushed nodes into bone, the relaxation is tried again with them and
+        ``HOLD_RINGS`` rings of nodes around them held where they were (up to ``RELAX_ROUNDS``
+        tries with the skin free), and when nothing with the skin free is kept, once more with
+        all of the skin held (:meth:`tissue_relaxer`). Returns the positions given if no try
+        is kept, or if no more than ``RELAX_ABOVE_NEW_POOR`` of the elements are newly below
+        the threshold."""
         threshold = self.assessor.sj_threshold
         new_poor = (shapes.scaled_jacobians < threshold) & (self.assessor.rest_shapes.scaled_jacobians >= threshold)
         if np.count_nonzero(new_poor) <= RELAX_ABOVE_NEW_POOR * len(new_poor):
             return nodes, shapes
-        relaxer, held = self.interior_relaxer, np.zeros(0, np.int64)
+        before = np.count_nonzero(shapes.scaled_jacobians < threshold)
+        relaxer, held, skin_held = self.interior_relaxer, np.zeros(0, np.int64), False
         for attempt in range(RELAX_ROUNDS + 1):
             relaxed = relaxer.relax(nodes)  # then the repair of what it inverted (which also lifts nodes out of bone)
             relaxed, trial = self._repaired(relaxed, self.assessor.moved(shapes, relaxed, transforms, np.flatnonzero(np.any(relaxed != nodes, axis=1))),
                                             transforms)
             pushed = self._pushed_into_bone(nodes, shapes, relaxed, trial, transforms)
-            if not pushed.size or attempt == RELAX_ROUNDS:
-                break
-            if attempt + 1 < RELAX_ROUNDS:
-                held = np.union1d(held, self.model.tets[self.model.node_elements.of_many(pushed)].ravel())  # with their neighbours
-                log.info("interior relaxation pushed %d soft nodes into bone: relaxing again with %d held", pushed.size, held.size)
+            after, inverted = np.count_nonzero(trial.scaled_jacobians < threshold), np.count_nonzero(trial.scaled_jacobians <= 0.0)
+            kept = not inverted and after < before and not pushed.size
+            log.info("interior relaxation%s: %d -> %d elements below %g, %d inverted, %d soft nodes pushed into bone (%s)",
+                     " with the skin held" if skin_held else "", before, after, threshold, inverted, pushed.size,
+                     "kept" if kept else "dropped")
+            if kept:
+                return relaxed, trial
+            if pushed.size and attempt + 1 < RELAX_ROUNDS:
+                for _ in range(HOLD_RINGS):
+                    pushed = np.unique(self.model.tets[self.model.node_elements.of_many(pushed)])
+                held = np.union1d(held, pushed)
                 free = self.relaxation_free.copy()
                 free[held] = False
                 relaxer = InteriorRelaxer.fit(self.model, free)
+            elif skin_held:
+                break
             else:
-                log.info("interior relaxation pushed %d soft nodes into bone: relaxing again with the skin held", pushed.size)
-                relaxer = self.tissue_relaxer
-        before, after = (np.count_nonzero(s.scaled_jacobians < threshold) for s in (shapes, trial))
-        kept = not np.any(trial.scaled_jacobians <= 0.0) and after < before and not pushed.size
-        log.info("interior relaxation: %d -> %d elements below %g, %d soft nodes pushed into bone (%s)", before, after, threshold, pushed.size,
-                 "kept" if kept else "dropped")
-        return (relaxed, trial) if kept else (nodes, shapes)
+                relaxer, skin_held = self.tissue_relaxer, True
+        return nodes, shapes
 
     def _repaired(self, nodes: np.ndarray, shapes: PoseShapes, transforms) -> tuple[np.ndarray, PoseShapes]:
         """(N, 3) positions ``nodes`` (with their shapes) after the repair (:func:`repair_frame`)
@@ -460,20 +475,24 @@ def repair_frame(posed: FEModel, parts: Parts, rest_mm: np.ndarray, edges_mm: np
     return result.nodes_mm, result.scaled_jacobians
 
 
-def improve_frame(posed: FEModel, parts: Parts, edges_mm: np.ndarray, interfaces: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+def improve_frame(posed: FEModel, parts: Parts, edges_mm: np.ndarray, interfaces: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+                  hold: np.ndarray | None = None) -> np.ndarray:
     """(N, 3) positions of a repaired frame after the smoothing pass (see ``IMPROVE_SWEEPS``):
     the free nodes of its elements below scaled Jacobian 0.2 moved where that raises them,
     bone nodes fixed, interface and skin nodes sliding along their surface, within
     ``IMPROVE_SKIN_EDGES`` (skin) or ``IMPROVE_EDGES`` of their mean edge length ``edges_mm``
     (N,). A node moves only where the worst element around it gets better. ``interfaces``:
-    the mesh's :func:`smoothing_interfaces`, if known."""
+    the mesh's :func:`smoothing_interfaces`, if known; ``hold`` (K,) more nodes kept fixed."""
     if interfaces is None:
         interfaces = smoothing_interfaces(posed)
     skin = np.zeros(posed.n_nodes, bool)
     skin[posed.boundary_nodes] = True
     normals = interface_normals(posed, faces=interfaces)
     limit = edges_mm * np.where(skin, IMPROVE_SKIN_EDGES, IMPROVE_EDGES)
-    return improve_quality(posed, parts.segmentation.node_is_bone, sweeps=IMPROVE_SWEEPS, normals=normals, n_random=8, max_move_mm=limit).nodes_mm
+    fixed = parts.segmentation.node_is_bone.copy()
+    if hold is not None:
+        fixed[hold] = True
+    return improve_quality(posed, fixed, sweeps=IMPROVE_SWEEPS, normals=normals, n_random=8, max_move_mm=limit).nodes_mm
 
 
 def smoothing_interfaces(model: FEModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -119,3 +119,19 @@ def test_a_frame_with_few_newly_poor_elements_is_not_relaxed(sitting):
     shapes = rep.assessor.rest_shapes
     nodes, kept = rep._relax(rest, shapes, transforms)
     assert nodes is rest and kept is shapes
+
+
+def test_the_smoothing_pass_keeps_held_nodes_where_they_are(sitting):
+    """``improve_frame(hold=...)``: what the finishing pass holds when a smoothing pushed it
+    into bone stays, the rest is smoothed as before."""
+    from iavca.pipeline import improve_frame
+
+    rep, nodes, shapes, _ = sitting
+    posed = rep.model.with_nodes(nodes)
+    free = improve_frame(posed, rep.parts, rep.edges_mm, rep.interfaces)
+    moved = np.flatnonzero(np.any(free != nodes, axis=1))
+    assert moved.size > 100
+    hold = moved[::2]
+    held = improve_frame(posed, rep.parts, rep.edges_mm, rep.interfaces, hold=hold)
+    assert np.array_equal(held[hold], nodes[hold])
+    assert np.any(held[moved[1::2]] != nodes[moved[1::2]])
