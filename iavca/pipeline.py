@@ -79,11 +79,9 @@ RELAX_ABOVE_NEW_POOR = 0.005
 #: 2.73 % below scaled Jacobian 0.2; three rings: kept, 2.17 %.)
 RELAX_ROUNDS = 2
 HOLD_RINGS = 3
-#: The volume restoration is tried this many times at most, each time holding still the soft
-#: nodes it pushed into bone (:meth:`Repositioner._restore_volume`).
-RESTORE_TRIES = 3
-#: The same for the smoothing pass (:meth:`Repositioner._finish`).
-SMOOTH_TRIES = 3
+#: The volume restoration and the smoothing pass are run this many times at most, each time
+#: holding still the soft nodes they pushed into bone (:meth:`Repositioner._holding_pushed`).
+PUSHED_TRIES = 3
 
 #: The first pass (skin fixed) is kept short: what it leaves mostly needs the skin freed.
 FIRST_PASS = {"stages": 2, "iterations": 100}
@@ -197,35 +195,40 @@ class Repositioner:
         nodes, shapes = self._relax(nodes, shapes, transforms)
         zones, bulge = (), None
         if restore_volume:
-            nodes, shapes, zones, bulge = self._restore_volume(nodes, shapes, transforms)
-        hold = np.zeros(0, np.int64)
-        for _ in range(SMOOTH_TRIES):
-            improved = improve_frame(self.model.with_nodes(nodes), self.parts, self.edges_mm, self.interfaces, hold=hold)
-            trial = self.assessor.moved(shapes, improved, transforms, np.flatnonzero(np.any(improved != nodes, axis=1)))
-            pushed = self._pushed_into_bone(nodes, shapes, improved, trial, transforms)
-            if not pushed.size:
-                return improved, trial, int(np.count_nonzero(np.any(improved != nodes, axis=1))), zones, bulge
-            hold = np.union1d(hold, pushed)
-            log.info("the smoothing pass pushed %d soft nodes into bone: holding them", pushed.size)
-        log.warning("the smoothing pass pushed soft nodes into bone %d times: left out", SMOOTH_TRIES)
-        return nodes, shapes, 0, zones, bulge
+            def restore(hold):
+                restored = self.volume_restorer.restore(nodes, shapes.scaled_jacobians, hold)
+                return restored.nodes_mm, restored.zones
 
-    def _restore_volume(self, nodes: np.ndarray, shapes: PoseShapes, transforms) -> tuple[np.ndarray, PoseShapes, tuple[ZoneChange, ...], np.ndarray | None]:
-        """(N, 3) positions with the soft tissue's volume restored (:mod:`iavca.volume`), their
-        shapes, what each region's restoration did and (N, 3) its offsets. Soft nodes it pushes
-        into bone are held still and the volume restored again, up to ``RESTORE_TRIES`` times;
-        then it is left out (the positions given, no regions, offsets None)."""
+            done = self._holding_pushed(restore, nodes, shapes, transforms, "the volume restoration")
+            if done is not None:
+                bulge = done[0] - nodes
+                nodes, shapes, zones = done
+
+        def smooth(hold):
+            return improve_frame(self.model.with_nodes(nodes), self.parts, self.edges_mm, self.interfaces, hold=hold), None
+
+        done = self._holding_pushed(smooth, nodes, shapes, transforms, "the smoothing pass")
+        if done is None:
+            return nodes, shapes, 0, zones, bulge
+        return done[0], done[1], int(np.count_nonzero(np.any(done[0] != nodes, axis=1))), zones, bulge
+
+    def _holding_pushed(self, step, nodes: np.ndarray, shapes: PoseShapes, transforms, what: str):
+        """``step(hold)`` -> ((N, 3) positions, anything) run on ``nodes`` (N, 3, with their
+        shapes), ``hold`` (K,) the nodes it must keep still: first none, then every soft node an
+        earlier run pushed into bone (:meth:`_pushed_into_bone`), up to ``PUSHED_TRIES`` runs.
+        Returns (positions, their shapes, the step's anything) of the first run that pushes
+        none, or None (logged) if every run did."""
         hold = np.zeros(0, np.int64)
-        for _ in range(RESTORE_TRIES):
-            restored = self.volume_restorer.restore(nodes, shapes.scaled_jacobians, hold)
-            trial = self.assessor.moved(shapes, restored.nodes_mm, transforms, np.flatnonzero(np.any(restored.nodes_mm != nodes, axis=1)))
-            pushed = self._pushed_into_bone(nodes, shapes, restored.nodes_mm, trial, transforms)
+        for _ in range(PUSHED_TRIES):
+            after, extra = step(hold)
+            trial = self.assessor.moved(shapes, after, transforms, np.flatnonzero(np.any(after != nodes, axis=1)))
+            pushed = self._pushed_into_bone(nodes, shapes, after, trial, transforms)
             if not pushed.size:
-                return restored.nodes_mm, trial, restored.zones, restored.nodes_mm - nodes
+                return after, trial, extra
             hold = np.union1d(hold, pushed)
-            log.info("the volume restoration pushed %d soft nodes into bone: holding them", pushed.size)
-        log.warning("the volume restoration pushed soft nodes into bone %d times: left out", RESTORE_TRIES)
-        return nodes, shapes, (), None
+            log.info("%s pushed %d soft nodes into bone: holding them", what, pushed.size)
+        log.warning("%s pushed soft nodes into bone %d times: left out", what, PUSHED_TRIES)
+        return None
 
     def _pushed_into_bone(self, nodes: np.ndarray, shapes: PoseShapes, after: np.ndarray, after_shapes: PoseShapes, transforms) -> np.ndarray:
         """(K,) the soft nodes inside bone at ``after`` (N, 3) that were not at ``nodes`` (N, 3)
@@ -267,9 +270,10 @@ class Repositioner:
             if kept:
                 return relaxed, trial
             if pushed.size and attempt + 1 < RELAX_ROUNDS:
+                ring = pushed
                 for _ in range(HOLD_RINGS):
-                    pushed = np.unique(self.model.tets[self.model.node_elements.of_many(pushed)])
-                held = np.union1d(held, pushed)
+                    ring = np.unique(self.model.tets[self.model.node_elements.of_many(ring)])
+                held = np.union1d(held, ring)
                 free = self.relaxation_free.copy()
                 free[held] = False
                 relaxer = InteriorRelaxer.fit(self.model, free)
@@ -293,7 +297,7 @@ class Repositioner:
         """(N,) bool, read-only: the nodes the interior relaxation moves (:meth:`_relax`): soft
         tissue off the tissue interfaces (organ surfaces stay where the deformer put them) and
         off the skin, except the skin of the transition regions, which gives way where
-        skinning squeezed the tissue below it (the buttocks and the front of the hip in
+        skinning squeezed the tissue below it (the buttocks and the backs of the thighs in
         sitting)."""
         free = ~self.parts.segmentation.node_is_bone
         transition = np.zeros(self.model.n_nodes, bool)
