@@ -397,6 +397,14 @@ class FEModel:
         out.flags.writeable = False
         return out
 
+    def nodes_within(self, nodes: np.ndarray, rings: int) -> np.ndarray:
+        """(K,) sorted indices of ``nodes`` (any shape of node indices) and of every node within
+        ``rings`` element rings of them (one ring: the nodes of the elements using them)."""
+        out = np.unique(nodes)
+        for _ in range(rings):
+            out = np.unique(self.tets[self.node_elements.of_many(out)])
+        return out
+
     @cached_property
     def boundary_nodes(self) -> np.ndarray:
         """(K,) int64 sorted indices of the nodes on the boundary (skin)."""

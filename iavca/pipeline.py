@@ -72,12 +72,10 @@ IMPROVE_SKIN_EDGES = 0.25
 #: female_small: 1.2-3.4 %), not walking or running (0.1-0.3 %), where the relaxation changed
 #: the share by at most 0.01 point for 5-7 s a pose.
 RELAX_ABOVE_NEW_POOR = 0.005
-#: Relaxations per pose with the skin of the transition regions free, at most: the first, and
-#: again with the soft nodes it pushed into bone held where they were, with HOLD_RINGS rings
-#: of nodes around them; then one with all of the skin held (:meth:`Repositioner._relax`).
-#: (One ring held: male_average's squat pushed 2 nodes again and ended with the skin held,
-#: 2.73 % below scaled Jacobian 0.2; three rings: kept, 2.17 %.)
-RELAX_ROUNDS = 2
+#: A relaxation that pushed soft nodes into bone is tried again with them and this many rings
+#: of nodes around them held where they were (:meth:`Repositioner._relax`). (One ring held:
+#: male_average's squat pushed 2 nodes again and ended with the skin held, 2.73 % below
+#: scaled Jacobian 0.2; three rings: kept, 2.17 %.)
 HOLD_RINGS = 3
 #: The volume restoration and the smoothing pass are run this many times at most, each time
 #: holding still the soft nodes they pushed into bone (:meth:`Repositioner._holding_pushed`).
@@ -246,42 +244,40 @@ class Repositioner:
         inverted and no soft node inside a bone of another segment that was not (a skinned
         mesh has no contact: the relaxation pushes belly skin into the flexed thigh's femur).
         If it pushed nodes into bone, the relaxation is tried again with them and
-        ``HOLD_RINGS`` rings of nodes around them held where they were (up to ``RELAX_ROUNDS``
-        tries with the skin free), and when nothing with the skin free is kept, once more with
-        all of the skin held (:meth:`tissue_relaxer`). Returns the positions given if no try
-        is kept, or if no more than ``RELAX_ABOVE_NEW_POOR`` of the elements are newly below
-        the threshold."""
+        ``HOLD_RINGS`` rings of nodes around them held where they were, and when no try with
+        the skin free is kept, once more with all of the skin held (:meth:`tissue_relaxer`).
+        Returns the positions given if no try is kept, or if no more than
+        ``RELAX_ABOVE_NEW_POOR`` of the elements are newly below the threshold."""
         threshold = self.assessor.sj_threshold
         new_poor = (shapes.scaled_jacobians < threshold) & (self.assessor.rest_shapes.scaled_jacobians >= threshold)
         if np.count_nonzero(new_poor) <= RELAX_ABOVE_NEW_POOR * len(new_poor):
             return nodes, shapes
-        before = np.count_nonzero(shapes.scaled_jacobians < threshold)
-        relaxer, held, skin_held = self.interior_relaxer, np.zeros(0, np.int64), False
-        for attempt in range(RELAX_ROUNDS + 1):
-            relaxed = relaxer.relax(nodes)  # then the repair of what it inverted (which also lifts nodes out of bone)
-            relaxed, trial = self._repaired(relaxed, self.assessor.moved(shapes, relaxed, transforms, np.flatnonzero(np.any(relaxed != nodes, axis=1))),
-                                            transforms)
-            pushed = self._pushed_into_bone(nodes, shapes, relaxed, trial, transforms)
-            after, inverted = np.count_nonzero(trial.scaled_jacobians < threshold), np.count_nonzero(trial.scaled_jacobians <= 0.0)
-            kept = not inverted and after < before and not pushed.size
-            log.info("interior relaxation%s: %d -> %d elements below %g, %d inverted, %d soft nodes pushed into bone (%s)",
-                     " with the skin held" if skin_held else "", before, after, threshold, inverted, pushed.size,
-                     "kept" if kept else "dropped")
-            if kept:
-                return relaxed, trial
-            if pushed.size and attempt + 1 < RELAX_ROUNDS:
-                ring = pushed
-                for _ in range(HOLD_RINGS):
-                    ring = np.unique(self.model.tets[self.model.node_elements.of_many(ring)])
-                held = np.union1d(held, ring)
-                free = self.relaxation_free.copy()
-                free[held] = False
-                relaxer = InteriorRelaxer.fit(self.model, free)
-            elif skin_held:
-                break
-            else:
-                relaxer, skin_held = self.tissue_relaxer, True
-        return nodes, shapes
+        relaxed, trial, pushed, kept = self._relaxed(self.interior_relaxer, nodes, shapes, transforms, "")
+        if not kept and pushed.size:
+            free = self.relaxation_free.copy()
+            free[self.model.nodes_within(pushed, HOLD_RINGS)] = False
+            relaxed, trial, pushed, kept = self._relaxed(InteriorRelaxer.fit(self.model, free), nodes, shapes, transforms, " with the pushed nodes held")
+        if not kept:
+            relaxed, trial, pushed, kept = self._relaxed(self.tissue_relaxer, nodes, shapes, transforms, " with the skin held")
+        return (relaxed, trial) if kept else (nodes, shapes)
+
+    def _relaxed(self, relaxer: InteriorRelaxer, nodes: np.ndarray, shapes: PoseShapes, transforms, how: str
+                 ) -> tuple[np.ndarray, PoseShapes, np.ndarray, bool]:
+        """One try of :meth:`_relax`: (N, 3) positions after ``relaxer`` and the repair of what
+        it inverted (which also lifts most nodes it pushed into bone out again), their shapes,
+        (K,) the soft nodes then newly inside bone, and whether to keep it (fewer elements below
+        the threshold than ``shapes``, none inverted, none pushed into bone); logged."""
+        threshold = self.assessor.sj_threshold
+        relaxed = relaxer.relax(nodes)
+        relaxed, trial = self._repaired(relaxed, self.assessor.moved(shapes, relaxed, transforms, np.flatnonzero(np.any(relaxed != nodes, axis=1))),
+                                        transforms)
+        pushed = self._pushed_into_bone(nodes, shapes, relaxed, trial, transforms)
+        before, after = (np.count_nonzero(s.scaled_jacobians < threshold) for s in (shapes, trial))
+        inverted = np.count_nonzero(trial.scaled_jacobians <= 0.0)
+        kept = not inverted and after < before and not pushed.size
+        log.info("interior relaxation%s: %d -> %d elements below %g, %d inverted, %d soft nodes pushed into bone (%s)", how, before, after, threshold,
+                 inverted, pushed.size, "kept" if kept else "dropped")
+        return relaxed, trial, pushed, kept
 
     def _repaired(self, nodes: np.ndarray, shapes: PoseShapes, transforms) -> tuple[np.ndarray, PoseShapes]:
         """(N, 3) positions ``nodes`` (with their shapes) after the repair (:func:`repair_frame`)
@@ -466,9 +462,7 @@ def repair_frame(posed: FEModel, parts: Parts, rest_mm: np.ndarray, edges_mm: np
         left = np.flatnonzero(result.scaled_jacobians < below)
         if not left.size:
             break
-        around = np.unique(posed.tets[left])
-        for _ in range(skin_rings):
-            around = np.unique(posed.tets[posed.node_elements.of_many(around)])
+        around = posed.nodes_within(posed.tets[left], skin_rings)
         freed = around[skin[around] & ~bone[around] & fixed[around]]  # bone nodes never move
         fixed = fixed.copy()
         fixed[freed] = False

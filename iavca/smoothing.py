@@ -305,9 +305,7 @@ def untangle_patches(model: FEModel, fixed: np.ndarray, *, rings: int = 2, itera
     if not bad.size:
         return nodes
     adj = model.node_elements
-    patch = np.unique(model.tets[bad])
-    for _ in range(rings):
-        patch = np.unique(model.tets[adj.of_many(patch)])
+    patch = model.nodes_within(model.tets[bad], rings)
     free = patch[~fixed[patch]]
     tets_around = adj.of_many(free)
     owner = np.repeat(free, adj.counts()[free])

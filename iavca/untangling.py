@@ -63,12 +63,9 @@ def region(model: FEModel, seeds: np.ndarray, fixed: np.ndarray, rings: int) -> 
     """(free nodes, elements) of the region around the ``seeds`` elements: the nodes of the
     seeds and of ``rings`` further element rings that are not ``fixed``, and every element
     touching one of them (the only elements their moves change)."""
-    adj = model.node_elements
-    nodes = np.unique(model.tets[seeds])
-    for _ in range(rings):
-        nodes = np.unique(model.tets[adj.of_many(nodes)])
+    nodes = model.nodes_within(model.tets[seeds], rings)
     free = nodes[~fixed[nodes]]
-    return free, np.unique(adj.of_many(free))
+    return free, np.unique(model.node_elements.of_many(free))
 
 
 def _shape_gradients(rest_mm: np.ndarray, tets: np.ndarray) -> np.ndarray:
