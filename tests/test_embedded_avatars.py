@@ -80,6 +80,7 @@ def test_individual_keeps_correspondence_quality_and_joints(female_small, small_
     assert np.array_equal(female_small.labels, small_std.labels)
     q = assess(female_small)
     assert q.n_inverted == 0
+    assert q.share_sj_below_threshold <= 0.02  # the issue's 98 %: 1.71 % measured (twelfth session)
     assets = MakeHumanAssets()
     surface = make_surface(preset("female_small"), assets)
     target = joint_centres(surface, assets)
@@ -103,6 +104,27 @@ def test_individual_keeps_correspondence_quality_and_joints(female_small, small_
     volume_l = signed_volumes(female_small.nodes_mm, female_small.tets).sum() / 1e6
     assert volume_l == pytest.approx(50.0 / 1.01, rel=0.10)
     assert np.abs(female_small.nodes_mm).max() < 2000.0
+
+
+def test_a_mapped_bone_keeps_its_affine_map_but_for_surface_slides(female_small, small_std):
+    """The femur is mapped affinely; the quality repair slides its surface nodes along the bone
+    surface (at most BONE_SLIDE_EDGES of an edge) and never moves its inner nodes."""
+    from iavca.avatars.individual import BONE_SLIDE_EDGES
+    from iavca.smoothing import mean_edge_lengths
+
+    ids = {v: k for k, v in female_small.label_names.items()}
+    femur = female_small.labels == ids["Femur_L"]
+    nodes = np.unique(female_small.tets[femur])
+    surface = np.intersect1d(nodes, female_small.tets[~femur])
+    joints = np.concatenate([ns.nodes for ns in female_small.node_sets])  # set exactly onto the joint centres
+    inner = np.setdiff1d(nodes, np.concatenate([surface, joints]))
+    src = np.column_stack([small_std.nodes_mm[inner], np.ones(inner.size)])
+    fit, *_ = np.linalg.lstsq(src, female_small.nodes_mm[inner], rcond=None)
+    assert inner.size >= 8 and np.abs(src @ fit - female_small.nodes_mm[inner]).max() < 1e-6
+    mapped = np.column_stack([small_std.nodes_mm[surface], np.ones(surface.size)]) @ fit
+    slide = np.linalg.norm(female_small.nodes_mm[surface] - mapped, axis=1)
+    bound = BONE_SLIDE_EDGES * mean_edge_lengths(female_small)[surface]
+    assert 0.0 < slide.max() and np.all(slide <= 1.2 * bound)
 
 
 def test_individuals_are_cached(female_small, monkeypatch):

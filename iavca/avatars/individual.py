@@ -18,8 +18,10 @@ body with the base mesh's vertex order) and its joint centres:
 5. a quality repair (:func:`iavca.smoothing.improve_quality`, joint nodes fixed): first
    inverted elements are untangled (skin and bone-surface nodes may slide along their
    surfaces there; what stays inverted goes to :func:`iavca.untangling.untangle_region`, the
-   standard anatomy's element shapes as targets), then poor elements improved with bones
-   fixed and skin nodes sliding along the skin by at most ``SKIN_SLIDE_EDGES``.
+   standard anatomy's element shapes as targets), then poor elements improved with the
+   bones' inner nodes fixed, skin nodes sliding along the skin by at most
+   ``SKIN_SLIDE_EDGES`` and bone-surface nodes along the bone surface by at most
+   ``BONE_SLIDE_EDGES`` (a bone keeps its surface; where that surface creases its nodes stay).
 """
 
 from __future__ import annotations
@@ -61,6 +63,12 @@ SKIN_LAYER_MM = 30.0
 #: mean edge lengths (a quarter edge, ~2 mm at standard: off the target skin by under 0.1 mm
 #: where its radius of curvature is 20 mm or more; at sharper creases they stay fixed).
 SKIN_SLIDE_EDGES = 0.25
+#: ... and bone-surface nodes slide along the bone surface by at most this many (twelfth
+#: session: with 30 quality sweeps instead of 10 the small male_average went from 2.79 % of
+#: elements below scaled Jacobian 0.2 to 2.17 %, 2.71 % with the bones fixed; the standard one
+#: from 0.37 % to 0.25 %). Most of the small mesh's poor elements have three or four nodes on
+#: bone (a thin soft layer between a bone and the skin or another bone).
+BONE_SLIDE_EDGES = 0.5
 
 
 @dataclass(frozen=True)
@@ -145,7 +153,7 @@ def _spline_moves(centres: np.ndarray, moves: np.ndarray, points: np.ndarray, ch
 
 
 def individualize(std: StandardAnatomy, skin_mm: np.ndarray, skin_triangles: np.ndarray, joints_mm: dict[str, np.ndarray], *, n_controls: int = 1500, title: str = "",
-                  repair_sweeps: int = 40, quality_sweeps: int = 10, chunk: int = 20000) -> tuple[FEModel, IndividualReport]:
+                  repair_sweeps: int = 40, quality_sweeps: int = 30, chunk: int = 20000) -> tuple[FEModel, IndividualReport]:
     """The standard anatomy deformed into the body with MakeHuman skin ``skin_mm`` (13,380, 3)
     (self-intersection free; triangles ``skin_triangles`` (T, 3)) and joint centres
     ``joints_mm`` (mm, avatar frame).
@@ -181,10 +189,12 @@ def individualize(std: StandardAnatomy, skin_mm: np.ndarray, skin_triangles: np.
     weight = np.ones(len(src))
     weight[joint_nodes] = 1e3
     joint_tree = cKDTree(joint_src)
+    splined = np.zeros(len(src), bool)
     for nodes in pieces:
         bone_node[nodes] = True
         if nodes.size < MIN_MAPPED_NODES:  # too few nodes to carry a map of their own
             final[nodes] = provisional[nodes]
+            splined[nodes] = True
             continue
         # the joint centres at the bone's ends (within JOINT_REACH_MM) pin its map as well
         near = np.unique(np.concatenate(joint_tree.query_ball_point(src[nodes], JOINT_REACH_MM))).astype(np.int64)
@@ -214,8 +224,8 @@ def individualize(std: StandardAnatomy, skin_mm: np.ndarray, skin_triangles: np.
     inverted_before = int(np.sum(scaled_jacobians(out, model.tets) <= 0.0))
     # repair, in two stages: untangle inverted elements, letting skin and bone-surface nodes
     # slide along their surfaces where they must (toes that crowd on the target skin, a foot
-    # bone close to the sole), then improve poor elements with bones fixed and the skin nodes
-    # sliding a little along the skin. Joint nodes never move.
+    # bone close to the sole), then improve poor elements with skin and bone-surface nodes
+    # sliding a little along their surfaces and inner bone nodes fixed. Joint nodes never move.
     fixed = np.zeros(len(src), bool)
     fixed[joint_nodes] = True
     normals = interface_normals(model, materials=mesher_regions(model.labels, std.labels_only))
@@ -229,10 +239,13 @@ def individualize(std: StandardAnatomy, skin_mm: np.ndarray, skin_triangles: np.
         if np.any(sj < 1e-3):  # last resort: the simultaneous untangler, standard shapes as targets
             bound = UNTANGLE_BOUND_EDGES * mean_edge_lengths(model)
             model = model.with_nodes(untangle_region(model, src, fixed, bound, rings=UNTANGLE_RINGS, sj=sj).nodes_mm)
-    fixed |= bone_node
-    normals[fixed] = 0.0
-    slide = np.full(len(src), np.inf)  # skin nodes slide along the skin, a little
-    slide[skin_nodes] = SKIN_SLIDE_EDGES * mean_edge_lengths(model)[skin_nodes]
+    sliding_bone = bone_node & np.any(normals != 0.0, axis=1)  # a creased bone surface gives no normal: fixed
+    fixed |= bone_node & ~sliding_bone & ~splined
+    normals[fixed | splined] = 0.0  # a splined piece's nodes move freely, a little
+    edges = mean_edge_lengths(model)
+    slide = np.full(len(src), np.inf)  # skin and bone-surface nodes slide along their surfaces, a little
+    slide[sliding_bone | splined] = BONE_SLIDE_EDGES * edges[sliding_bone | splined]
+    slide[skin_nodes] = np.minimum(slide[skin_nodes], SKIN_SLIDE_EDGES * edges[skin_nodes])
     repaired = improve_quality(model, fixed, sweeps=quality_sweeps, normals=normals, n_random=8, max_move_mm=slide)
     model = model.with_nodes(repaired.nodes_mm)
     q = assess(model)

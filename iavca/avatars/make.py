@@ -30,7 +30,7 @@ from .surface import repair
 log = logging.getLogger(__name__)
 
 #: Bump when the individualization method changes results (invalidates cached avatars).
-METHOD_VERSION = 5
+METHOD_VERSION = 6
 
 
 def cache_dir() -> Path:
