@@ -80,6 +80,13 @@ HOLD_RINGS = 3
 #: The volume restoration and the smoothing pass are run this many times at most, each time
 #: holding still the soft nodes they pushed into bone (:meth:`Repositioner._holding_pushed`).
 PUSHED_TRIES = 3
+#: Where the repair after a relaxation leaves elements inverted, the nodes within this many
+#: element rings of them are put back where the relaxation started and the repair runs again,
+#: one ring, then two, then three (:meth:`Repositioner._relaxed`). (male_tall_heavy's squat on
+#: one BLAS thread: the repair inverted one interior element it could not mend, which dropped
+#: the held try and left the skin held, 2.46 % below scaled Jacobian 0.2; with its 31 nodes
+#: put back: 0 inverted, 1.89 % as on two threads.)
+UNDO_RINGS = (1, 2, 3)
 
 #: The first pass (skin fixed) is kept short: what it leaves mostly needs the skin freed.
 FIRST_PASS = {"stages": 2, "iterations": 100}
@@ -219,7 +226,7 @@ class Repositioner:
         hold = np.zeros(0, np.int64)
         for _ in range(PUSHED_TRIES):
             after, extra = step(hold)
-            trial = self.assessor.moved(shapes, after, transforms, np.flatnonzero(np.any(after != nodes, axis=1)))
+            trial = self._moved_shapes(after, nodes, shapes, transforms)
             pushed = self._pushed_into_bone(nodes, shapes, after, trial, transforms)
             if not pushed.size:
                 return after, trial, extra
@@ -269,8 +276,17 @@ class Repositioner:
         the threshold than ``shapes``, none inverted, none pushed into bone); logged."""
         threshold = self.assessor.sj_threshold
         relaxed = relaxer.relax(nodes)
-        relaxed, trial = self._repaired(relaxed, self.assessor.moved(shapes, relaxed, transforms, np.flatnonzero(np.any(relaxed != nodes, axis=1))),
-                                        transforms)
+        relaxed, trial = self._repaired(relaxed, self._moved_shapes(relaxed, nodes, shapes, transforms), transforms)
+        for rings in UNDO_RINGS:
+            left = np.flatnonzero(trial.scaled_jacobians <= 0.0)
+            if not left.size:
+                break
+            back = self.model.nodes_within(self.model.tets[left], rings)
+            undone = relaxed.copy()
+            undone[back] = nodes[back]
+            relaxed, trial = self._repaired(undone, self._moved_shapes(undone, nodes, shapes, transforms), transforms)
+            log.info("interior relaxation%s: %d elements left inverted; %d nodes around them put back, repaired again: %d inverted", how,
+                     left.size, back.size, np.count_nonzero(trial.scaled_jacobians <= 0.0))
         pushed = self._pushed_into_bone(nodes, shapes, relaxed, trial, transforms)
         before, after = (np.count_nonzero(s.scaled_jacobians < threshold) for s in (shapes, trial))
         inverted = np.count_nonzero(trial.scaled_jacobians <= 0.0)
@@ -279,6 +295,10 @@ class Repositioner:
                  inverted, pushed.size, "kept" if kept else "dropped")
         return relaxed, trial, pushed, kept
 
+    def _moved_shapes(self, after: np.ndarray, nodes: np.ndarray, shapes: PoseShapes, transforms) -> PoseShapes:
+        """The shapes at ``after`` (N, 3), updated from those of ``nodes`` (N, 3) where they differ."""
+        return self.assessor.moved(shapes, after, transforms, np.flatnonzero(np.any(after != nodes, axis=1)))
+
     def _repaired(self, nodes: np.ndarray, shapes: PoseShapes, transforms) -> tuple[np.ndarray, PoseShapes]:
         """(N, 3) positions ``nodes`` (with their shapes) after the repair (:func:`repair_frame`)
         of their elements below the repair's thresholds, and their shapes."""
@@ -286,7 +306,7 @@ class Repositioner:
             return nodes, shapes
         repaired, _ = repair_frame(self.model.with_nodes(nodes), self.parts, self.model.nodes_mm, self.edges_mm, sj=shapes.scaled_jacobians,
                                    below=self.repair_below)
-        return repaired, self.assessor.moved(shapes, repaired, transforms, np.flatnonzero(np.any(repaired != nodes, axis=1)))
+        return repaired, self._moved_shapes(repaired, nodes, shapes, transforms)
 
     @cached_property
     def relaxation_free(self) -> np.ndarray:

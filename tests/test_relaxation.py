@@ -135,3 +135,33 @@ def test_the_smoothing_pass_keeps_held_nodes_where_they_are(sitting):
     held = improve_frame(posed, rep.parts, rep.edges_mm, rep.interfaces, hold=hold)
     assert np.array_equal(held[hold], nodes[hold])
     assert np.any(held[moved[1::2]] != nodes[moved[1::2]])
+
+
+def test_what_the_repair_leaves_inverted_is_put_back_and_repaired_again(sitting, monkeypatch):
+    """An element the repair after a relaxation leaves inverted: the nodes within one ring of
+    it go back to where the relaxation started and the repair runs again."""
+    import dataclasses
+
+    from iavca.pipeline import Repositioner
+
+    rep, nodes, shapes, transforms = sitting
+    free = rep.relaxation_free
+    element = int(np.flatnonzero(free[rep.model.tets].all(axis=1))[0])
+    real = Repositioner._repaired
+    calls = []
+
+    def first_leaves_one_inverted(self, positions, positions_shapes, tr):
+        out, out_shapes = real(self, positions, positions_shapes, tr)
+        calls.append(positions.copy())
+        if len(calls) == 1:
+            sj = out_shapes.scaled_jacobians.copy()
+            sj[element] = -0.5
+            out_shapes = dataclasses.replace(out_shapes, scaled_jacobians=sj)
+        return out, out_shapes
+
+    monkeypatch.setattr(Repositioner, "_repaired", first_leaves_one_inverted)
+    relaxed, trial, _, _ = rep._relaxed(rep.interior_relaxer, nodes, shapes, transforms, "")
+    back = rep.model.nodes_within(rep.model.tets[[element]], 1)
+    assert len(calls) == 2
+    assert np.array_equal(calls[1][back], nodes[back]) and not np.array_equal(calls[0][back], nodes[back])
+    assert np.all(trial.scaled_jacobians > 0.0)
