@@ -85,7 +85,7 @@ PUSHED_TRIES = 3
 #: one ring, then two, then three (:meth:`Repositioner._relaxed`). (male_tall_heavy's squat on
 #: one BLAS thread: the repair inverted one interior element it could not mend, which dropped
 #: the held try and left the skin held, 2.46 % below scaled Jacobian 0.2; with its 31 nodes
-#: put back: 0 inverted, 1.89 % as on two threads.)
+#: put back: 0 inverted, 1.87 %; 1.89 % on two threads, where that element did not occur.)
 UNDO_RINGS = (1, 2, 3)
 
 #: The first pass (skin fixed) is kept short: what it leaves mostly needs the skin freed.
@@ -271,7 +271,9 @@ class Repositioner:
     def _relaxed(self, relaxer: InteriorRelaxer, nodes: np.ndarray, shapes: PoseShapes, transforms, how: str
                  ) -> tuple[np.ndarray, PoseShapes, np.ndarray, bool]:
         """One try of :meth:`_relax`: (N, 3) positions after ``relaxer`` and the repair of what
-        it inverted (which also lifts most nodes it pushed into bone out again), their shapes,
+        it inverted (which also lifts most nodes it pushed into bone out again; around what the
+        repair leaves inverted the nodes are put back where they started, ``UNDO_RINGS``, and
+        the repair runs again), their shapes,
         (K,) the soft nodes then newly inside bone, and whether to keep it (fewer elements below
         the threshold than ``shapes``, none inverted, none pushed into bone); logged."""
         threshold = self.assessor.sj_threshold

@@ -21,7 +21,8 @@ body with the base mesh's vertex order) and its joint centres:
    standard anatomy's element shapes as targets), then poor elements improved with the
    bones' inner nodes fixed, skin nodes sliding along the skin by at most
    ``SKIN_SLIDE_EDGES`` and bone-surface nodes along the bone surface by at most
-   ``BONE_SLIDE_EDGES`` (a bone keeps its surface; where that surface creases its nodes stay).
+   ``BONE_SLIDE_EDGES`` (a bone keeps its surface; where that surface creases its nodes stay;
+   the pieces that follow the spline move freely within that bound).
 """
 
 from __future__ import annotations
@@ -63,11 +64,14 @@ SKIN_LAYER_MM = 30.0
 #: mean edge lengths (a quarter edge, ~2 mm at standard: off the target skin by under 0.1 mm
 #: where its radius of curvature is 20 mm or more; at sharper creases they stay fixed).
 SKIN_SLIDE_EDGES = 0.25
-#: ... and bone-surface nodes slide along the bone surface by at most this many (twelfth
-#: session: with 30 quality sweeps instead of 10 the small male_average went from 2.79 % of
-#: elements below scaled Jacobian 0.2 to 2.17 %, 2.71 % with the bones fixed; the standard one
-#: from 0.37 % to 0.25 %). Most of the small mesh's poor elements have three or four nodes on
-#: bone (a thin soft layer between a bone and the skin or another bone).
+#: ... and bone-surface nodes slide along the bone surface by at most this many, while the
+#: nodes of the bone pieces that follow the spline (too few nodes for a map: vertebrae, discs,
+#: clavicles, patellae, hand bones) move freely within the same bound. Twelfth session, the
+#: small male_average with 30 quality sweeps instead of 10: bones fixed 2.71 % of elements
+#: below scaled Jacobian 0.2 (2.79 % with 10), surfaces sliding 2.17 %, the splined pieces
+#: free too 1.61 %; the standard one 0.37 % -> 0.26 %. Most of the small mesh's poor elements
+#: had three or four nodes on bone (thin soft layers between a bone and the skin or another
+#: bone, slivers in the gaps between vertebrae and discs).
 BONE_SLIDE_EDGES = 0.5
 
 
