@@ -49,9 +49,8 @@ def _surface_nodes(model: FEModel, label: int) -> np.ndarray:
     """Nodes of ``label``'s elements that also belong to other labels' elements or the skin."""
     inside = model.labels == label
     mine = np.unique(model.tets[inside])
-    others = np.zeros(model.n_nodes, bool)
+    others = model.on_boundary.copy()
     others[model.tets[~inside].ravel()] = True
-    others[model.boundary_nodes] = True
     return mine[others[mine]]
 
 

@@ -163,6 +163,7 @@ _TOPOLOGY_CACHES = (
     "face_counts",
     "boundary_faces",
     "boundary_nodes",
+    "on_boundary",
     "label_ids",
     "label_index",
     "tissue_groups",
@@ -409,6 +410,15 @@ class FEModel:
     def boundary_nodes(self) -> np.ndarray:
         """(K,) int64 sorted indices of the nodes on the boundary (skin)."""
         out = np.unique(self.boundary_faces)
+        out.flags.writeable = False
+        return out
+
+    @cached_property
+    def on_boundary(self) -> np.ndarray:
+        """(N,) bool, read-only: whether each node is on the boundary (skin): :attr:`boundary_nodes`
+        as a mask."""
+        out = np.zeros(self.n_nodes, bool)
+        out[self.boundary_nodes] = True
         out.flags.writeable = False
         return out
 

@@ -320,9 +320,7 @@ class Repositioner:
         free = ~self.parts.segmentation.node_is_bone
         transition = np.zeros(self.model.n_nodes, bool)
         transition[self.model.tets[self.parts.element_region >= 0]] = True
-        skin = np.zeros(self.model.n_nodes, bool)
-        skin[self.model.boundary_nodes] = True
-        free[skin & ~transition] = False
+        free[self.model.on_boundary & ~transition] = False
         faces, _, other = self.interfaces
         free[faces[other >= 0]] = False  # the faces between two materials
         free.flags.writeable = False
@@ -474,8 +472,7 @@ def repair_frame(posed: FEModel, parts: Parts, rest_mm: np.ndarray, edges_mm: np
         around every element below ``UNTANGLED_SJ``.
     """
     bone = parts.segmentation.node_is_bone
-    skin = np.zeros(posed.n_nodes, bool)
-    skin[posed.boundary_nodes] = True
+    skin = posed.on_boundary
     fixed = bone | skin
     start = posed if start_mm is None else posed.with_nodes(start_mm)
     result = untangle_region(start, rest_mm, fixed, MAX_REPAIR_MOVE_EDGES * edges_mm, rings=REPAIR_RINGS, threshold=UNTANGLED_SJ, target=below, sj=sj,
@@ -505,8 +502,7 @@ def improve_frame(posed: FEModel, parts: Parts, edges_mm: np.ndarray, interfaces
     the mesh's :func:`smoothing_interfaces`, if known; ``hold`` (K,) more nodes kept fixed."""
     if interfaces is None:
         interfaces = smoothing_interfaces(posed)
-    skin = np.zeros(posed.n_nodes, bool)
-    skin[posed.boundary_nodes] = True
+    skin = posed.on_boundary
     normals = interface_normals(posed, faces=interfaces)
     limit = edges_mm * np.where(skin, IMPROVE_SKIN_EDGES, IMPROVE_EDGES)
     fixed = parts.segmentation.node_is_bone.copy()

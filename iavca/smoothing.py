@@ -36,8 +36,7 @@ class SmoothingResult:
 
 def interface_nodes(model: FEModel) -> np.ndarray:
     """(N,) bool: nodes on the boundary or shared by elements of different labels."""
-    out = np.zeros(model.n_nodes, bool)
-    out[model.boundary_nodes] = True
+    out = model.on_boundary.copy()
     adj = model.node_elements
     labels = model.labels[adj.indices]
     starts = adj.indptr[:-1]

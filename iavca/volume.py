@@ -143,9 +143,7 @@ def fit_zones(model: FEModel, segmentation: Segmentation, element_region: np.nda
         (:attr:`iavca.parts.Parts.element_region`).
     """
     bone = segmentation.node_is_bone
-    skin = np.zeros(model.n_nodes, bool)
-    skin[model.boundary_nodes] = True
-    skin &= ~bone
+    skin = model.on_boundary & ~bone
     soft_element = ~bone[model.tets].all(axis=1)
     _, weights = segmentation.skinning_weights(model.nodes_mm)
     blend = np.clip(2.0 * (1.0 - (weights**2).sum(axis=1)), 0.0, 1.0)

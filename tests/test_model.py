@@ -78,6 +78,8 @@ def test_boundary_faces_are_the_outer_skin_and_point_outwards():
     faces = m.boundary_faces
     assert faces.shape == (12 * n * n, 3)  # 6 sides x n^2 squares x 2 triangles
     assert len(m.boundary_nodes) == (n + 1) ** 3 - (n - 1) ** 3
+    assert np.array_equal(np.flatnonzero(m.on_boundary), m.boundary_nodes) and not m.on_boundary.flags.writeable
+    assert m.with_nodes(m.nodes_mm + 1.0).on_boundary is m.on_boundary  # a topology cache, shared
     p = m.nodes_mm[faces]
     # divergence theorem: the closed outward surface encloses the mesh volume
     enclosed = np.einsum("ij,ij->i", p[:, 0], np.cross(p[:, 1], p[:, 2])).sum() / 6.0

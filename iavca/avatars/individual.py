@@ -248,7 +248,8 @@ def individualize(std: StandardAnatomy, skin_mm: np.ndarray, skin_triangles: np.
     normals[fixed | splined] = 0.0  # a splined piece's nodes move freely, a little
     edges = mean_edge_lengths(model)
     slide = np.full(len(src), np.inf)  # skin and bone-surface nodes slide along their surfaces, a little
-    slide[sliding_bone | splined] = BONE_SLIDE_EDGES * edges[sliding_bone | splined]
+    moving_bone = sliding_bone | splined
+    slide[moving_bone] = BONE_SLIDE_EDGES * edges[moving_bone]
     slide[skin_nodes] = np.minimum(slide[skin_nodes], SKIN_SLIDE_EDGES * edges[skin_nodes])
     repaired = improve_quality(model, fixed, sweeps=quality_sweeps, normals=normals, n_random=8, max_move_mm=slide)
     model = model.with_nodes(repaired.nodes_mm)

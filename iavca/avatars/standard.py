@@ -240,9 +240,7 @@ def split_soft_tissue(model: FEModel, fat_depth_mm: float) -> np.ndarray:
     fat = np.flatnonzero(soft)[depth < fat_depth_mm]
     labels[fat] = 2
     faces_on_skin = np.zeros(model.n_elements, bool)
-    on_skin = np.zeros(model.n_nodes, bool)
-    on_skin[model.boundary_nodes] = True
-    faces_on_skin[np.sum(on_skin[model.tets], axis=1) >= 3] = True
+    faces_on_skin[np.sum(model.on_boundary[model.tets], axis=1) >= 3] = True
     labels[soft & faces_on_skin] = 1
     return labels
 

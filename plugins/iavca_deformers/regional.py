@@ -172,6 +172,4 @@ class LBSRBF(RegionalTPS):
     interior soft tissue of each transition region by TPS from the skin and bone landmarks."""
 
     def _unknown(self, rest, segmentation) -> np.ndarray:
-        skin = np.zeros(rest.n_nodes, bool)
-        skin[rest.boundary_nodes] = True
-        return (segmentation.node_region >= 0) & ~skin
+        return (segmentation.node_region >= 0) & ~rest.on_boundary
