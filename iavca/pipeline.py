@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .contact import BoneSurface, Obstacles
 from .errors import InputError
 from .model import FEModel
 from .parts import Parts, parts_for
@@ -262,9 +263,11 @@ class Repositioner:
         (:mod:`iavca.relaxation`, the skin of the transition regions free: :meth:`relaxation_free`)
         and whatever that inverted is repaired (:func:`repair_frame`). The result is kept if it
         leaves fewer elements below the assessor's scaled Jacobian threshold (0.2), none
-        inverted and no soft node inside a bone of another segment that was not (a skinned
-        mesh has no contact: the relaxation pushes belly skin into the flexed thigh's femur).
-        If it pushed nodes into bone (the first try: more than ``UNREPAIRED_PUSHED_ABOVE``
+        inverted and no soft node inside a bone of another segment that was not. The
+        relaxation and its repair have the posed bones as obstacles (:meth:`obstacles`,
+        :mod:`iavca.contact`; a skinned mesh has none, and without them the relaxation pushed
+        belly skin into the flexed thigh's femur), so the tries below are what is left for a
+        node the contact misses. If it pushed nodes into bone (the first try: more than ``UNREPAIRED_PUSHED_ABOVE``
         before its repair, which is then skipped), the relaxation is tried again with them and
         ``HOLD_RINGS`` rings of nodes around them held where they were (up to ``HOLD_TRIES``
         times, each holding what every earlier try pushed), and when no try with the skin free
@@ -292,7 +295,7 @@ class Repositioner:
     def _relaxed(self, relaxer: InteriorRelaxer, nodes: np.ndarray, shapes: PoseShapes, transforms, how: str, *, give_up_above: int | None = None
                  ) -> tuple[np.ndarray, PoseShapes, np.ndarray, bool]:
         """One try of :meth:`_relax`: (N, 3) positions after ``relaxer`` and the repair of what
-        it inverted (which also lifts most nodes it pushed into bone out again; around what the
+        it inverted (both with the posed bones as obstacles) (which also lifts most nodes it pushed into bone out again; around what the
         repair leaves inverted the nodes are put back where they started, ``UNDO_RINGS``, and
         the repair runs again), their shapes,
         (K,) the soft nodes then newly inside bone, and whether to keep it (fewer elements below
@@ -300,14 +303,15 @@ class Repositioner:
         ``give_up_above``, a relaxation that pushes more soft nodes than that into bone is
         dropped before its repair (returned unrepaired, with those nodes)."""
         threshold = self.assessor.sj_threshold
-        relaxed = relaxer.relax(nodes)
+        obstacles = self.obstacles(nodes, transforms)
+        relaxed = relaxer.relax(nodes, obstacles=obstacles)
         trial = self._moved_shapes(relaxed, nodes, shapes, transforms)
         if give_up_above is not None:
             pushed = self._pushed_into_bone(nodes, shapes, relaxed, trial, transforms)
             if pushed.size > give_up_above:
                 log.info("interior relaxation%s: %d soft nodes pushed into bone before the repair (dropped unrepaired)", how, pushed.size)
                 return relaxed, trial, pushed, False
-        relaxed, trial = self._repaired(relaxed, trial, transforms)
+        relaxed, trial = self._repaired(relaxed, trial, transforms, obstacles)
         for rings in UNDO_RINGS:
             left = np.flatnonzero(trial.scaled_jacobians <= 0.0)
             if not left.size:
@@ -315,7 +319,7 @@ class Repositioner:
             back = self.model.nodes_within(self.model.tets[left], rings)
             undone = relaxed.copy()
             undone[back] = nodes[back]
-            relaxed, trial = self._repaired(undone, self._moved_shapes(undone, nodes, shapes, transforms), transforms)
+            relaxed, trial = self._repaired(undone, self._moved_shapes(undone, nodes, shapes, transforms), transforms, obstacles)
             log.info("interior relaxation%s: %d elements left inverted; %d nodes around them put back, repaired again: %d inverted", how,
                      left.size, back.size, np.count_nonzero(trial.scaled_jacobians <= 0.0))
         pushed = self._pushed_into_bone(nodes, shapes, relaxed, trial, transforms)
@@ -330,14 +334,34 @@ class Repositioner:
         """The shapes at ``after`` (N, 3), updated from those of ``nodes`` (N, 3) where they differ."""
         return self.assessor.moved(shapes, after, transforms, np.flatnonzero(np.any(after != nodes, axis=1)))
 
-    def _repaired(self, nodes: np.ndarray, shapes: PoseShapes, transforms) -> tuple[np.ndarray, PoseShapes]:
+    def _repaired(self, nodes: np.ndarray, shapes: PoseShapes, transforms, obstacles: Obstacles | None = None) -> tuple[np.ndarray, PoseShapes]:
         """(N, 3) positions ``nodes`` (with their shapes) after the repair (:func:`repair_frame`)
-        of their elements below the repair's thresholds, and their shapes."""
+        of their elements below the repair's thresholds, and their shapes; ``obstacles``: the
+        posed bones, to keep the moved nodes out of them."""
         if not np.any(shapes.scaled_jacobians < self.repair_below):
             return nodes, shapes
         repaired, _ = repair_frame(self.model.with_nodes(nodes), self.parts, self.model.nodes_mm, self.edges_mm, sj=shapes.scaled_jacobians,
-                                   below=self.repair_below)
+                                   below=self.repair_below, obstacles=obstacles)
         return repaired, self._moved_shapes(repaired, nodes, shapes, transforms)
+
+    def obstacles(self, nodes: np.ndarray, transforms) -> Obstacles:
+        """The bones posed at ``nodes`` (N, 3; ``transforms`` the frame's) as obstacles for the
+        soft tissue (:mod:`iavca.contact`): the nodes to keep out are the soft nodes not inside a
+        bone at ``nodes``; margins ``contact.MARGIN_EDGES`` of each node's mean edge length."""
+        from .contact import MARGIN_EDGES
+
+        test = self.assessor.bone_test
+        already = test.inside(nodes, transforms)
+
+        def inside(positions: np.ndarray) -> np.ndarray:
+            return np.setdiff1d(test.inside(positions, transforms), already, assume_unique=True)
+
+        return self.bone_surface.posed(nodes, MARGIN_EDGES * self.edges_mm, inside)
+
+    @cached_property
+    def bone_surface(self) -> BoneSurface:
+        """The surface of the avatar's bones (:class:`iavca.contact.BoneSurface`), found at the first relaxed pose."""
+        return BoneSurface.of(self.model, self.parts.segmentation.node_is_bone)
 
     @cached_property
     def relaxation_free(self) -> np.ndarray:
@@ -481,7 +505,8 @@ def repair_thresholds(rest_sj: np.ndarray) -> np.ndarray:
 
 
 def repair_frame(posed: FEModel, parts: Parts, rest_mm: np.ndarray, edges_mm: np.ndarray, *, sj: np.ndarray | None = None,
-                 start_mm: np.ndarray | None = None, below: np.ndarray | float = UNTANGLED_SJ) -> tuple[np.ndarray, np.ndarray]:
+                 start_mm: np.ndarray | None = None, below: np.ndarray | float = UNTANGLED_SJ, obstacles: Obstacles | None = None
+                 ) -> tuple[np.ndarray, np.ndarray]:
     """((N, 3) positions, (M,) their scaled Jacobians) of a deformed frame untangled
     (:func:`iavca.untangling.untangle_region`, the rest shapes as targets). First the
     soft-tissue nodes around the inverted elements move with bone and skin nodes fixed; where
@@ -499,13 +524,14 @@ def repair_frame(posed: FEModel, parts: Parts, rest_mm: np.ndarray, edges_mm: np
     :param below: the scaled Jacobian each element must reach, for all or (M,) per element
         (:func:`repair_thresholds`): a pass follows while one is below it. The regions grow
         around every element below ``UNTANGLED_SJ``.
+    :param obstacles: the posed bones, to keep the moved nodes out of them (:mod:`iavca.contact`).
     """
     bone = parts.segmentation.node_is_bone
     skin = posed.on_boundary
     fixed = bone | skin
     start = posed if start_mm is None else posed.with_nodes(start_mm)
     result = untangle_region(start, rest_mm, fixed, MAX_REPAIR_MOVE_EDGES * edges_mm, rings=REPAIR_RINGS, threshold=UNTANGLED_SJ, target=below, sj=sj,
-                             origin_mm=posed.nodes_mm, **FIRST_PASS)
+                             origin_mm=posed.nodes_mm, obstacles=obstacles, edges_mm=edges_mm, **FIRST_PASS)
     for rings, interior_edges, skin_rings, skin_edges in (*SKIN_PASSES, *WIDER_PASSES):
         left = np.flatnonzero(result.scaled_jacobians < below)
         if not left.size:
@@ -517,7 +543,7 @@ def repair_frame(posed: FEModel, parts: Parts, rest_mm: np.ndarray, edges_mm: np
         log.info("repair: %d elements still inverted; freeing %d more skin nodes around them", left.size, freed.size)
         limit = np.where(skin, skin_edges, interior_edges) * edges_mm
         result = untangle_region(posed.with_nodes(result.nodes_mm), rest_mm, fixed, limit, rings=rings, threshold=UNTANGLED_SJ,
-                                 target=below, sj=result.scaled_jacobians, origin_mm=posed.nodes_mm)
+                                 target=below, sj=result.scaled_jacobians, origin_mm=posed.nodes_mm, obstacles=obstacles, edges_mm=edges_mm)
     return result.nodes_mm, result.scaled_jacobians
 
 

@@ -18,6 +18,12 @@ every element towards the regular tetrahedron.
 Fixed nodes (bones, the skin) never move; every free node stays inside a box within the ball
 of the caller's distance bound around its start (or around where an earlier pass started),
 which L-BFGS-B enforces exactly.
+
+With the posed bones as obstacles (:mod:`iavca.contact`), each free node within
+``CONTACT_NEAR_EDGES`` of its mean edge length of a bone's surface is kept on the outer side of
+the bone's tangent plane nearest to it (where it starts, if it starts on the inner side) by a
+penalty added to the objective, ``CONTACT_WEIGHT * sum_i max(0, (d_i - n_i . x_i) / l_i)^2``
+(``l_i`` its mean edge length): the repair untangles without pushing tissue into a bone.
 """
 
 from __future__ import annotations
@@ -28,6 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import minimize
 
+from .contact import Obstacles
 from .model import FEModel
 from .quality import scaled_jacobians
 
@@ -43,6 +50,13 @@ STAGES = 4
 ITERATIONS = 300
 #: How often (iterations) the solver checks whether the region is untangled, to stop early.
 CHECK_EVERY = 10
+#: With obstacles: the free nodes nearer a bone's surface than this many of their mean edge
+#: lengths are kept out of it ...
+CONTACT_NEAR_EDGES = 2.0
+#: ... by a penalty of this weight per squared edge length of a node's depth past its plane
+#: (an element's distortion is ~1 at its rest shape: a node 0.03 edge past its plane costs as
+#: much as one element doubled in distortion).
+CONTACT_WEIGHT = 1e3
 
 
 @dataclass(frozen=True)
@@ -118,9 +132,31 @@ class _Energy:
         return value, self._grad[self.free].ravel()
 
 
+class _ContactPenalty:
+    """The obstacles' penalty of :func:`untangle_region` (see the module docstring) for the
+    free nodes ``free`` (F,) at ``nodes_mm`` (N, 3): the planes are those where the nodes start."""
+
+    def __init__(self, obstacles: Obstacles, nodes_mm: np.ndarray, free: np.ndarray, edges_mm: np.ndarray):
+        edges = edges_mm[free]
+        self.near = np.flatnonzero(obstacles.distances_mm(nodes_mm, free) < CONTACT_NEAR_EDGES * edges)
+        self.normals, offsets = obstacles.planes(nodes_mm, free[self.near])
+        self.offsets = np.minimum(offsets, np.einsum("ij,ij->i", self.normals, nodes_mm[free[self.near]]))
+        self.edges = edges[self.near]
+
+    def add_to(self, x: np.ndarray, grad: np.ndarray) -> float:
+        """The penalty at free positions ``x`` (F, 3); adds its gradient to ``grad`` (F, 3) in place."""
+        depth = (self.offsets - np.einsum("ij,ij->i", self.normals, x[self.near])) / self.edges
+        past = depth > 0.0
+        if not past.any():
+            return 0.0
+        grad[self.near[past]] -= (2.0 * CONTACT_WEIGHT * depth[past] / self.edges[past])[:, None] * self.normals[past]
+        return CONTACT_WEIGHT * float(np.sum(depth[past] ** 2))
+
+
 def untangle_region(model: FEModel, rest_mm: np.ndarray, fixed: np.ndarray, max_move_mm: np.ndarray, *, rings: int = 1,
                     threshold: float = 1e-3, stages: int = STAGES, iterations: int = ITERATIONS, sj: np.ndarray | None = None,
-                    origin_mm: np.ndarray | None = None, target: float | np.ndarray | None = None) -> UntangleResult:
+                    origin_mm: np.ndarray | None = None, target: float | np.ndarray | None = None, obstacles: Obstacles | None = None,
+                    edges_mm: np.ndarray | None = None) -> UntangleResult:
     """Untangle the elements of ``model`` (its nodes: the deformed positions) whose scaled
     Jacobian is below ``threshold``, moving the free nodes around them.
 
@@ -136,6 +172,8 @@ def untangle_region(model: FEModel, rest_mm: np.ndarray, fixed: np.ndarray, max_
     :param stages: solves with a shrinking ``delta``, each of at most ``iterations`` L-BFGS-B
         iterations; a solve stops early once no element of the region is below ``target``.
     :param sj: (M,) the scaled Jacobians of ``model`` if already known.
+    :param obstacles: the posed bones to keep the free nodes out of (see the module
+        docstring), with ``edges_mm`` (N,) the nodes' mean edge lengths.
     """
     nodes = model.nodes_mm
     sj = scaled_jacobians(nodes, model.tets) if sj is None else sj
@@ -153,8 +191,13 @@ def untangle_region(model: FEModel, rest_mm: np.ndarray, fixed: np.ndarray, max_
     half = 1.0 / np.sqrt(3.0)  # a box inside the ball of the bound
     bounds = list(zip(np.minimum(centre - half, 0.0), np.maximum(centre + half, 0.0)))
 
+    penalty = _ContactPenalty(obstacles, nodes, free, edges_mm) if obstacles is not None else None
+
     def scaled(y: np.ndarray) -> tuple[float, np.ndarray]:
-        value, grad = energy(start + scale * y)
+        x = start + scale * y
+        value, grad = energy(x)
+        if penalty is not None:
+            value += penalty.add_to(x.reshape(-1, 3), grad.reshape(-1, 3))
         return value, grad * scale
 
     def below(y: np.ndarray) -> int:

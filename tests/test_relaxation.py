@@ -205,8 +205,8 @@ def test_what_the_repair_leaves_inverted_is_put_back_and_repaired_again(sitting,
     real = Repositioner._repaired
     calls = []
 
-    def first_leaves_one_inverted(self, positions, positions_shapes, tr):
-        out, out_shapes = real(self, positions, positions_shapes, tr)
+    def first_leaves_one_inverted(self, positions, positions_shapes, tr, obstacles=None):
+        out, out_shapes = real(self, positions, positions_shapes, tr, obstacles)
         calls.append(positions.copy())
         if len(calls) == 1:
             sj = out_shapes.scaled_jacobians.copy()
@@ -220,3 +220,24 @@ def test_what_the_repair_leaves_inverted_is_put_back_and_repaired_again(sitting,
     assert len(calls) == 2
     assert np.array_equal(calls[1][back], nodes[back]) and not np.array_equal(calls[0][back], nodes[back])
     assert np.all(trial.scaled_jacobians > 0.0)
+
+
+def test_the_relaxation_gets_the_posed_bones_as_obstacles(sitting):
+    """The pose's obstacles find no node inside at the positions they are made for, find a
+    soft node planted inside a bone and give it a plane it is on the inner side of; the
+    relaxation with them leaves no soft node inside a bone that was not."""
+    rep, nodes, shapes, transforms = sitting
+    obstacles = rep.obstacles(nodes, transforms)
+    assert obstacles.inside(nodes).size == 0
+    bone = rep.parts.segmentation.node_is_bone
+    deep = np.setdiff1d(np.flatnonzero(bone), rep.bone_surface.nodes)
+    inner = deep[np.argmax(obstacles.distances_mm(nodes, deep))]  # the bone node farthest from its surface
+    soft = int(np.flatnonzero(rep.relaxation_free)[0])
+    planted = nodes.copy()
+    planted[soft] = nodes[inner] + 0.01
+    assert soft in obstacles.inside(planted)
+    normal, offset = obstacles.planes(planted, np.array([soft]))
+    assert normal[0] @ planted[soft] < offset[0]
+    relaxed = rep.interior_relaxer.relax(nodes, obstacles=obstacles)
+    test = rep.assessor.bone_test
+    assert np.setdiff1d(test.inside(relaxed, transforms), test.inside(nodes, transforms)).size == 0

@@ -1,0 +1,140 @@
+"""The bones as obstacles (iavca.contact) in the relaxation and in the repair."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import block_mesh, inside_exhaustively, make_model
+from scipy.spatial import cKDTree
+
+from iavca import FEModel
+from iavca.contact import BoneSurface, Obstacles
+from iavca.quality import scaled_jacobians
+from iavca.relaxation import InteriorRelaxer
+from iavca.smoothing import interface_nodes
+from iavca.untangling import untangle_region
+
+
+def plane_obstacle(axis: int, at_mm: float, n_nodes: int, margin_mm: float = 0.5, sign: float = 1.0) -> Obstacles:
+    """The half-space ``sign * (x[axis] - at_mm) < 0`` as an obstacle: its surface sampled every
+    2.5 mm over 0-50 mm, normals ``sign`` along ``axis``, every node's margin ``margin_mm``."""
+    u, v = np.meshgrid(np.arange(0.0, 50.01, 2.5), np.arange(0.0, 50.01, 2.5))
+    others = [k for k in range(3) if k != axis]
+    points = np.zeros((u.size, 3))
+    points[:, axis] = at_mm
+    points[:, others[0]], points[:, others[1]] = u.ravel(), v.ravel()
+    normals = np.zeros_like(points)
+    normals[:, axis] = sign
+
+    def inside(x: np.ndarray) -> np.ndarray:
+        return np.flatnonzero(sign * (x[:, axis] - at_mm) < 0.0)
+
+    return Obstacles(points, normals, cKDTree(points), np.full(n_nodes, margin_mm), inside)
+
+
+def test_the_bone_surface_faces_outwards_and_holds_the_bones_outer_nodes():
+    model = make_model(5, jitter=0.1)
+    is_bone = np.zeros(model.n_nodes, bool)
+    is_bone[model.tets[model.labels == 3]] = True
+    bone_tets = model.tets[is_bone[model.tets].all(axis=1)]  # the bone, as the bone test takes it
+    surface = BoneSurface.of(model, is_bone)
+    corners = model.nodes_mm[surface.faces]
+    centre = corners.mean(axis=1)
+    normal = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    step = 0.2
+    assert inside_exhaustively(centre - step * normal, model.nodes_mm, bone_tets).all()
+    assert not inside_exhaustively(centre + step * normal, model.nodes_mm, bone_tets).any()
+    assert np.array_equal(surface.nodes, np.unique(surface.faces))
+    assert is_bone[surface.nodes].all() and surface.nodes.size < is_bone.sum()  # the bone has inner nodes too
+
+
+def test_planes_lie_at_the_nearest_surface_node_a_margin_out():
+    model = make_model(5)
+    bone_tets = model.tets[model.labels == 3]
+    is_bone = np.zeros(model.n_nodes, bool)
+    is_bone[bone_tets] = True
+    x_min = model.nodes_mm[is_bone, 0].min()  # the bone block's face towards the fat: x = 20
+    obstacles = BoneSurface.of(model, is_bone).posed(model.nodes_mm, np.full(model.n_nodes, 0.5), lambda x: np.zeros(0, np.int64))
+    probe = np.flatnonzero(np.all(np.isclose(model.nodes_mm, [x_min - 10.0, 20.0, 30.0]), axis=1))
+    normals, offsets = obstacles.planes(model.nodes_mm, probe)
+    np.testing.assert_allclose(normals, [[-1.0, 0.0, 0.0]], atol=1e-12)
+    np.testing.assert_allclose(offsets, [-x_min + 0.5])
+    np.testing.assert_allclose(obstacles.distances_mm(model.nodes_mm, probe), [10.0])
+
+
+def _interior(model: FEModel) -> np.ndarray:
+    free = np.ones(model.n_nodes, bool)
+    free[model.boundary_nodes] = False
+    return free
+
+
+def test_the_relaxation_keeps_free_nodes_out_of_an_obstacle_sliding_on_it():
+    """The block moved down by 15 mm: without contact its interior follows rigidly and a layer
+    of nodes ends 5 mm below the floor z = 0; with the floor as an obstacle every free node stays
+    above it by the margin, those that touched it lying on it, the rest above."""
+    model = make_model(5, jitter=0.1)
+    free = _interior(model)
+    relaxer = InteriorRelaxer.fit(model, free)
+    moved = model.nodes_mm - [0.0, 0.0, 15.0]
+    floor = plane_obstacle(2, 0.0, model.n_nodes)
+    assert (relaxer.relax(moved)[free, 2] < -4.0).any()
+    relaxed = relaxer.relax(moved, iterations=20, obstacles=floor)
+    z = relaxed[free, 2]
+    assert z.min() >= 0.5 - 1e-9
+    touching = np.isclose(z, 0.5, atol=1e-6)
+    assert touching.sum() >= 16 and (z[~touching] > 0.5 + 1e-3).all()
+    assert np.array_equal(relaxed[~free], moved[~free])
+    assert scaled_jacobians(relaxed, model.tets).min() > 0
+
+
+def test_an_obstacle_nothing_touches_changes_nothing():
+    model = make_model(5, jitter=0.1)
+    relaxer = InteriorRelaxer.fit(model, _interior(model))
+    moved = model.nodes_mm.copy()
+    moved[_interior(model)] += np.random.default_rng(3).uniform(-2.0, 2.0, (int(_interior(model).sum()), 3))
+    floor = plane_obstacle(2, -100.0, model.n_nodes)
+    assert np.array_equal(relaxer.relax(moved, iterations=5, obstacles=floor), relaxer.relax(moved, iterations=5))
+
+
+@pytest.fixture
+def knot():
+    """A block with one interior node pushed through its neighbours to x = 32 mm (rest: 20)."""
+    xyz, tets = block_mesh(5, spacing=10.0)
+    centre = np.flatnonzero(np.all(xyz == 20.0, axis=1))[0]
+    moved = xyz.copy()
+    moved[centre] += np.array([12.0, -11.0, 3.0])
+    return FEModel.from_arrays(xyz, tets), FEModel.from_arrays(moved, tets), centre
+
+
+def test_the_repair_untangles_without_crossing_an_obstacle(knot):
+    """Untangled freely, the knot's node goes back near x = 20; with the half-space x < 26 as
+    an obstacle it untangles outside it, past at least half the margin (the penalty is stiff,
+    not exact: measured 0.43 of the 0.5 mm)."""
+    rest, posed, centre = knot
+    fixed = interface_nodes(posed)
+    bound = np.full(posed.n_nodes, 12.0)
+    free_result = untangle_region(posed, rest.nodes_mm, fixed, bound)
+    assert free_result.nodes_mm[centre, 0] < 26.0
+    wall = plane_obstacle(0, 26.0, posed.n_nodes, margin_mm=0.5)
+    result = untangle_region(posed, rest.nodes_mm, fixed, bound, obstacles=wall, edges_mm=np.full(posed.n_nodes, 10.0))
+    assert result.inverted_after == 0 and scaled_jacobians(result.nodes_mm, posed.tets).min() > 0
+    assert result.nodes_mm[centre, 0] >= 26.0 + 0.25
+    assert np.array_equal(result.nodes_mm[fixed], posed.nodes_mm[fixed])
+
+
+def test_the_repairs_penalty_gradient_matches_finite_differences(knot):
+    from iavca.untangling import _ContactPenalty
+
+    rest, posed, centre = knot
+    wall = plane_obstacle(0, 26.0, posed.n_nodes, margin_mm=0.5)
+    free = np.array([centre])
+    penalty = _ContactPenalty(wall, posed.nodes_mm, free, np.full(posed.n_nodes, 10.0))
+    x = np.array([[25.0, 9.0, 23.0]])  # 1.5 mm past the plane
+    grad = np.zeros_like(x)
+    value = penalty.add_to(x, grad)
+    assert value > 0
+    h = 1e-6
+    numeric = [(penalty.add_to(x + h * e.reshape(1, 3), np.zeros_like(x)) - penalty.add_to(x - h * e.reshape(1, 3), np.zeros_like(x))) / (2 * h) for e in np.eye(3)]
+    np.testing.assert_allclose(grad.ravel(), numeric, rtol=1e-6)
+    assert penalty.add_to(np.array([[30.0, 9.0, 23.0]]), np.zeros_like(x)) == 0.0
