@@ -67,6 +67,23 @@ REST_SJ_SHARE = 0.5
 IMPROVE_SWEEPS = 30
 IMPROVE_EDGES = 1.0
 IMPROVE_SKIN_EDGES = 0.25
+#: Between the volume restoration and the smoothing pass, the finishing pass optimizes the
+#: elements below scaled Jacobian 0.2 with the repair's solver (:func:`optimize_frame`): the
+#: simultaneous untangling and smoothing objective over them and OPTIMIZE_RINGS element rings,
+#: OPTIMIZE_ITERATIONS L-BFGS-B iterations, no node farther than OPTIMIZE_EDGES of its mean edge
+#: length, only the nodes the relaxation frees moving, the bones as obstacles; each element
+#: aims at 0.2, or OPTIMIZE_REST_SHARE of its rest scaled Jacobian if that is lower. The
+#: smoothing pass then moves node by node what the solver left (male_average's standard
+#: squat: 15,235 elements below 0.2 after the volume restoration; 11,653 after the solver and
+#: 8,248 after the smoothing, against 10,993 after the smoothing alone).
+OPTIMIZE_ITERATIONS = 300
+OPTIMIZE_RINGS = 1
+OPTIMIZE_EDGES = 1.0
+OPTIMIZE_REST_SHARE = 0.9
+#: The solver's ``delta`` in the optimization pass (its region has nothing inverted): small,
+#: so that its objective is a barrier against inverting an element (see
+#: :func:`iavca.untangling.untangle_region`).
+OPTIMIZE_DELTA = 1e-6
 #: The finishing pass relaxes the interior (:meth:`Repositioner._relax`) only when more than
 #: this share of the elements are below scaled Jacobian 0.2 and were not at rest: a deeply
 #: flexed joint (the repaired sittings and squattings of the standard male_average and
@@ -209,7 +226,8 @@ class Repositioner:
                 ) -> tuple[np.ndarray, PoseShapes, int, tuple[ZoneChange, ...], np.ndarray | None]:
         """A single pose's finishing pass after the repair: the soft tissue's interior relaxed
         (:meth:`_relax`), its volume restored (:mod:`iavca.volume`; unless not
-        ``restore_volume``), then the smoothing pass (:func:`improve_frame`). Returns (N, 3)
+        ``restore_volume``), its poor elements optimized (:func:`optimize_frame`), then the
+        smoothing pass (:func:`improve_frame`). Returns (N, 3)
         positions, their shapes, how many nodes the smoothing moved, what each region's
         restoration did and (N, 3) the restoration's offsets (mm; None when it did not run)."""
         nodes, shapes = self._relax(nodes, shapes, transforms)
@@ -224,6 +242,14 @@ class Repositioner:
                 bulge = done[0] - nodes
                 nodes, shapes, zones = done
 
+        def optimize(hold):
+            return optimize_frame(self.model.with_nodes(nodes), self.model.nodes_mm, self.edges_mm, ~self.relaxation_free, self.optimize_target,
+                                  sj=shapes.scaled_jacobians, obstacles=self.obstacles(nodes, transforms), hold=hold), None
+
+        done = self._holding_pushed(optimize, nodes, shapes, transforms, "the optimization pass")
+        if done is not None:
+            nodes, shapes = done[0], done[1]
+
         def smooth(hold):
             return improve_frame(self.model.with_nodes(nodes), self.parts, self.edges_mm, self.interfaces, hold=hold), None
 
@@ -234,10 +260,11 @@ class Repositioner:
 
     def _holding_pushed(self, step, nodes: np.ndarray, shapes: PoseShapes, transforms, what: str):
         """``step(hold)`` -> ((N, 3) positions, anything) run on ``nodes`` (N, 3, with their
-        shapes), ``hold`` (K,) the nodes it must keep still: first none, then every soft node an
-        earlier run pushed into bone (:meth:`_pushed_into_bone`), up to ``PUSHED_TRIES`` runs.
-        Returns (positions, their shapes, the step's anything) of the first run that pushes
-        none, or None (logged) if every run did."""
+        shapes), ``hold`` (K,) the nodes it must keep still: first none. A run that pushes soft
+        nodes into bone (:meth:`_pushed_into_bone`) is kept with those nodes put back where they
+        were if that inverts nothing and pushes none, else run again holding every node a run
+        pushed, up to ``PUSHED_TRIES`` runs. Returns (positions, their shapes, the step's
+        anything) of the first run kept, or None (logged) if none was."""
         hold = np.zeros(0, np.int64)
         for _ in range(PUSHED_TRIES):
             after, extra = step(hold)
@@ -245,6 +272,12 @@ class Repositioner:
             pushed = self._pushed_into_bone(nodes, shapes, after, trial, transforms)
             if not pushed.size:
                 return after, trial, extra
+            back = after.copy()
+            back[pushed] = nodes[pushed]
+            back_shapes = self._moved_shapes(back, nodes, shapes, transforms)
+            if not np.any(back_shapes.scaled_jacobians <= 0.0) and not self._pushed_into_bone(nodes, shapes, back, back_shapes, transforms).size:
+                log.info("%s pushed %d soft nodes into bone: put back", what, pushed.size)
+                return back, back_shapes, extra
             hold = np.union1d(hold, pushed)
             log.info("%s pushed %d soft nodes into bone: holding them", what, pushed.size)
         log.warning("%s pushed soft nodes into bone %d times: left out", what, PUSHED_TRIES)
@@ -357,6 +390,14 @@ class Repositioner:
             return np.setdiff1d(test.inside(positions, transforms), already, assume_unique=True)
 
         return self.bone_surface.posed(nodes, MARGIN_EDGES * self.edges_mm, inside)
+
+    @cached_property
+    def optimize_target(self) -> np.ndarray:
+        """(M,) read-only: the scaled Jacobian each element aims at in the optimization pass
+        (the assessor's threshold, 0.2, or ``OPTIMIZE_REST_SHARE`` of its rest one if lower)."""
+        out = np.minimum(self.assessor.sj_threshold, OPTIMIZE_REST_SHARE * self.assessor.rest_shapes.scaled_jacobians)
+        out.flags.writeable = False
+        return out
 
     @cached_property
     def bone_surface(self) -> BoneSurface:
@@ -545,6 +586,37 @@ def repair_frame(posed: FEModel, parts: Parts, rest_mm: np.ndarray, edges_mm: np
         result = untangle_region(posed.with_nodes(result.nodes_mm), rest_mm, fixed, limit, rings=rings, threshold=UNTANGLED_SJ,
                                  target=below, sj=result.scaled_jacobians, origin_mm=posed.nodes_mm, obstacles=obstacles, edges_mm=edges_mm)
     return result.nodes_mm, result.scaled_jacobians
+
+
+def optimize_frame(posed: FEModel, rest_mm: np.ndarray, edges_mm: np.ndarray, fixed: np.ndarray, target: np.ndarray, *,
+                   sj: np.ndarray | None = None, obstacles: Obstacles | None = None, hold: np.ndarray | None = None) -> np.ndarray:
+    """(N, 3) positions of a frame after the optimization pass (see ``OPTIMIZE_ITERATIONS``):
+    the simultaneous untangling and smoothing solver (:func:`iavca.untangling.untangle_region`,
+    the rest shapes ``rest_mm`` (N, 3) as targets) over the elements below their ``target``
+    (M,) and ``OPTIMIZE_RINGS`` rings, the nodes not ``fixed`` (N,) bool nor in ``hold`` (K,) moving
+    within ``OPTIMIZE_EDGES`` of their mean edge length ``edges_mm`` (N,), kept out of the
+    ``obstacles`` if given. ``sj`` (M,): the frame's scaled Jacobians, if known."""
+    fixed = np.array(fixed, bool)
+    if hold is not None:
+        fixed[hold] = True
+    sj = scaled_jacobians(posed.nodes_mm, posed.tets) if sj is None else sj
+    result = untangle_region(posed, rest_mm, fixed, OPTIMIZE_EDGES * edges_mm, rings=OPTIMIZE_RINGS, threshold=target, target=target, sj=sj,
+                             stages=1, iterations=OPTIMIZE_ITERATIONS, obstacles=obstacles, edges_mm=edges_mm, delta=OPTIMIZE_DELTA)
+    log.info("optimization pass: %d free nodes; elements below their aim %d -> %d", result.n_free, result.inverted_before, result.inverted_after)
+    return _without_new_inversions(posed, result.nodes_mm, result.scaled_jacobians, sj)
+
+
+def _without_new_inversions(posed: FEModel, nodes_mm: np.ndarray, sj_after: np.ndarray, sj_before: np.ndarray) -> np.ndarray:
+    """``nodes_mm`` (N, 3), or ``posed``'s positions if they invert an element (``sj_after`` <= 0
+    where ``sj_before`` > 0, both (M,)): the optimization pass never inverts what it was given
+    (its solver's barrier, ``OPTIMIZE_DELTA``, makes that rare; putting back the nodes of the
+    inverted element and one or two rings more inverted 11, then 26 of its neighbours in
+    female_small's standard sitting with ``delta`` 1e-3)."""
+    inverted = np.flatnonzero((sj_after <= 0.0) & (sj_before > 0.0))
+    if not inverted.size:
+        return nodes_mm
+    log.warning("optimization pass: it inverted %d elements, left out", inverted.size)
+    return posed.nodes_mm.copy()
 
 
 def improve_frame(posed: FEModel, parts: Parts, edges_mm: np.ndarray, interfaces: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,

@@ -52,7 +52,7 @@ ITERATIONS = 300
 CHECK_EVERY = 10
 #: With obstacles: the free nodes nearer a bone's surface than this many of their mean edge
 #: lengths are kept out of it ...
-CONTACT_NEAR_EDGES = 2.0
+CONTACT_NEAR_EDGES = 3.0
 #: ... by a penalty of this weight per squared edge length of a node's depth past its plane
 #: (an element's distortion is ~1 at its rest shape: a node 0.03 edge past its plane costs as
 #: much as one element doubled in distortion).
@@ -154,9 +154,9 @@ class _ContactPenalty:
 
 
 def untangle_region(model: FEModel, rest_mm: np.ndarray, fixed: np.ndarray, max_move_mm: np.ndarray, *, rings: int = 1,
-                    threshold: float = 1e-3, stages: int = STAGES, iterations: int = ITERATIONS, sj: np.ndarray | None = None,
+                    threshold: float | np.ndarray = 1e-3, stages: int = STAGES, iterations: int = ITERATIONS, sj: np.ndarray | None = None,
                     origin_mm: np.ndarray | None = None, target: float | np.ndarray | None = None, obstacles: Obstacles | None = None,
-                    edges_mm: np.ndarray | None = None) -> UntangleResult:
+                    edges_mm: np.ndarray | None = None, delta: float | None = None) -> UntangleResult:
     """Untangle the elements of ``model`` (its nodes: the deformed positions) whose scaled
     Jacobian is below ``threshold``, moving the free nodes around them.
 
@@ -165,7 +165,8 @@ def untangle_region(model: FEModel, rest_mm: np.ndarray, fixed: np.ndarray, max_
     :param max_move_mm: (N,) each free node stays within this distance of where it starts (of
         ``origin_mm`` (N, 3) if given: where an earlier pass started; the nodes must be inside).
     :param rings: element rings around the inverted elements whose free nodes move.
-    :param threshold: the scaled Jacobian below which an element seeds the region.
+    :param threshold: the scaled Jacobian below which an element seeds the region (one, or (M,)
+        per element).
     :param target: the scaled Jacobian every element of the region should reach (one or (M,);
         default ``threshold``): the solve stops once none is below it, and the result counts
         the elements below it (e.g. lower for elements that were that poor at rest already).
@@ -174,6 +175,11 @@ def untangle_region(model: FEModel, rest_mm: np.ndarray, fixed: np.ndarray, max_
     :param sj: (M,) the scaled Jacobians of ``model`` if already known.
     :param obstacles: the posed bones to keep the free nodes out of (see the module
         docstring), with ``edges_mm`` (N,) the nodes' mean edge lengths.
+    :param delta: the first stage's ``delta``, instead of Escobar et al.'s choice (which is
+        ``EPSILON`` for a region with nothing inverted). A small one makes the objective a
+        barrier against inverting an element: with ``delta`` 1e-3 an inverted, nearly flat
+        element costs less than one at its rest shape, so a solve over many poor elements
+        can trade one element's inversion for the others' gain.
     """
     nodes = model.nodes_mm
     sj = scaled_jacobians(nodes, model.tets) if sj is None else sj
@@ -214,7 +220,7 @@ def untangle_region(model: FEModel, rest_mm: np.ndarray, fixed: np.ndarray, max_
     y = np.zeros_like(start)
     best, best_bad = y, before
     sigma_min = float(energy.sigma(start).min())
-    energy.delta = float(np.sqrt(EPSILON * (EPSILON - min(sigma_min, 0.0))))
+    energy.delta = float(np.sqrt(EPSILON * (EPSILON - min(sigma_min, 0.0)))) if delta is None else float(delta)
     for stage in range(stages):
         found = minimize(scaled, y, jac=True, method="L-BFGS-B", bounds=bounds, callback=stop_when_untangled, options={"maxiter": iterations})
         y = found.x

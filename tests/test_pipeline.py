@@ -236,3 +236,23 @@ def test_the_volume_restoration_can_be_left_out(tmp_path, capsys):
     assert main(["-q", "repose", "preset:female_small", "--resolution", "small", "--pose", "sitting", "--no-volume", "--no-png", "-o", str(out)]) == 0
     (record,) = json.loads((out / "quality.json").read_text())["records"]
     assert record["volume_regions"] == [] and record["volume_bulge_mm"] == 0.0 and record["smoothed_nodes"] > 0
+
+
+def test_an_optimization_that_inverts_an_element_is_left_out():
+    """The optimization pass's guard: a result with an element inverted that was not gives way
+    to the positions the pass started from; one without is kept as it is."""
+    from conftest import make_model
+
+    from iavca.pipeline import _without_new_inversions
+    from iavca.quality import scaled_jacobians
+
+    posed = make_model(5, jitter=0.1)
+    interior = np.setdiff1d(np.arange(posed.n_nodes), posed.boundary_nodes)
+    moved = posed.nodes_mm.copy()
+    moved[interior[-1]] += [0.3, 0.0, 0.0]
+    before = scaled_jacobians(posed.nodes_mm, posed.tets)
+    assert _without_new_inversions(posed, moved, scaled_jacobians(moved, posed.tets), before) is moved
+    moved[interior[0]] += [25.0, 0.0, 0.0]  # through its neighbours
+    after = scaled_jacobians(moved, posed.tets)
+    assert after.min() <= 0 and before.min() > 0
+    np.testing.assert_array_equal(_without_new_inversions(posed, moved, after, before), posed.nodes_mm)

@@ -241,3 +241,68 @@ def test_the_relaxation_gets_the_posed_bones_as_obstacles(sitting):
     relaxed = rep.interior_relaxer.relax(nodes, obstacles=obstacles)
     test = rep.assessor.bone_test
     assert np.setdiff1d(test.inside(relaxed, transforms), test.inside(nodes, transforms)).size == 0
+
+
+def test_the_optimization_pass_raises_poor_elements_moving_only_its_free_nodes_within_their_bound(sitting):
+    """``optimize_frame`` on the repaired sitting: fewer elements below their aim, none
+    inverted, no fixed or held node moved, none farther than OPTIMIZE_EDGES of its edge length,
+    no soft node newly inside bone."""
+    from iavca.pipeline import OPTIMIZE_EDGES, optimize_frame
+
+    rep, nodes, shapes, transforms = sitting
+    posed = rep.model.with_nodes(nodes)
+    fixed = ~rep.relaxation_free
+    aim = rep.optimize_target
+    out = optimize_frame(posed, rep.model.nodes_mm, rep.edges_mm, fixed, aim, sj=shapes.scaled_jacobians, obstacles=rep.obstacles(nodes, transforms))
+    after = rep.assessor.shapes(out, transforms).scaled_jacobians
+    assert np.count_nonzero(after < aim) < np.count_nonzero(shapes.scaled_jacobians < aim)
+    assert after.min() > 0 and np.array_equal(out[fixed], nodes[fixed])
+    assert (np.linalg.norm(out - nodes, axis=1) <= OPTIMIZE_EDGES * rep.edges_mm + 1e-9).all()
+    test = rep.assessor.bone_test
+    assert np.setdiff1d(test.inside(out, transforms), test.inside(nodes, transforms)).size == 0
+    moved = np.flatnonzero(np.any(out != nodes, axis=1))
+    hold = moved[::2]
+    held = optimize_frame(posed, rep.model.nodes_mm, rep.edges_mm, fixed, aim, sj=shapes.scaled_jacobians, hold=hold)
+    assert np.array_equal(held[hold], nodes[hold]) and np.any(held[moved[1::2]] != nodes[moved[1::2]])
+
+
+def test_a_finishing_step_that_pushes_a_node_into_bone_is_kept_with_it_put_back_or_run_holding_it(sitting, monkeypatch):
+    """A step moving many nodes, one of them counted as pushed into bone: kept with that node
+    where it was when that inverts nothing; when it would invert an element, run again with the
+    node held."""
+    from iavca.pipeline import Repositioner
+
+    rep, nodes, shapes, transforms = sitting
+    free = np.flatnonzero(rep.relaxation_free)
+    victim, others = int(free[0]), free[1:200]
+    calls = []
+
+    def step(hold):
+        calls.append(hold.copy())
+        out = nodes.copy()
+        out[others] += 0.01
+        if victim not in hold:
+            out[victim] += 0.01
+        return out, None
+
+    real = Repositioner._pushed_into_bone
+    monkeypatch.setattr(Repositioner, "_pushed_into_bone", lambda self, a, sa, b, sb, tr: np.union1d(real(self, a, sa, b, sb, tr), [victim])
+                        if np.any(b[victim] != a[victim]) else real(self, a, sa, b, sb, tr))
+    after, _, _ = rep._holding_pushed(step, nodes, shapes, transforms, "a step")
+    assert len(calls) == 1 and np.array_equal(after[victim], nodes[victim]) and np.all(after[others] != nodes[others])
+
+    calls.clear()
+    real_moved = Repositioner._moved_shapes
+
+    def put_back_inverts(self, after, start, start_shapes, tr):  # positions with the victim back where it was count as inverted
+        out = real_moved(self, after, start, start_shapes, tr)
+        if np.array_equal(after[victim], start[victim]) and np.any(after[others] != start[others]) and not calls[-1].size:
+            sj = out.scaled_jacobians.copy()
+            sj[0] = -1.0
+            import dataclasses
+            out = dataclasses.replace(out, scaled_jacobians=sj)
+        return out
+
+    monkeypatch.setattr(Repositioner, "_moved_shapes", put_back_inverts)
+    after, _, _ = rep._holding_pushed(step, nodes, shapes, transforms, "a step")
+    assert len(calls) == 2 and victim in calls[1] and np.array_equal(after[victim], nodes[victim])
