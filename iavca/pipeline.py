@@ -101,7 +101,8 @@ HOLD_RINGS = 3
 HOLD_TRIES = 2
 #: The first try is not repaired when its relaxation alone put more soft nodes than this into
 #: bone: the repair lifts some out but never all of so many, so the try holding them follows at
-#: once, holding those found before the repair (measured at standard: the sittings 36-49 before
+#: once, holding those found before the repair (a fallback since the relaxation has the bones
+#: as obstacles, which leave none; measured without them at standard: the sittings 36-49 before
 #: the repair, none after; the squats 170-223 before, 91-117 after. male_average's squat: the
 #: held try 22,196 elements below scaled Jacobian 0.2 holding the 223, 22,420 holding the 117,
 #: and the first try's repair, ~25 s, saved).

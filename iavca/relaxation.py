@@ -118,6 +118,7 @@ class InteriorRelaxer:
         held = self.coupling @ x[self.fixed]
         corner = np.empty(self.grads.shape)
         contacts = _Contacts(self, obstacles, x) if obstacles is not None else None
+        k = -1
         for k in range(iterations + (CONTACT_EXTRA_ITERATIONS if contacts is not None else 0)):
             kernels.arap_corner_terms(x, self.tets, self.grads, self.volumes, POLAR_ITERATIONS, corner)
             rhs = self.scatter @ corner.reshape(-1, 3)
@@ -186,8 +187,10 @@ class _Contacts:
             if not held.any():
                 return unconstrained
             h = np.flatnonzero(held)
-            multipliers = np.linalg.solve(self.columns[rows[h]][:, h] * gram[np.ix_(h, h)], gap[h])
-            x = unconstrained - self.columns[:, h] @ (multipliers[:, None] * normals[h])
+            multipliers = np.linalg.solve(self.columns[np.ix_(rows[h], h)] * gram[np.ix_(h, h)], gap[h])
+            forces = np.zeros_like(normals)
+            forces[h] = multipliers[:, None] * normals[h]
+            x = unconstrained - self.columns @ forces
             now = held.copy()
             now[h[multipliers > 0.0]] = False  # the force on a node is -multiplier * normal: > 0 pulls it in
             free = np.flatnonzero(~held)
