@@ -4,7 +4,10 @@ deformed frame (the pipeline's quality gate).
 :func:`improve_quality` moves each free node of a poor element towards the centroid of its
 neighbours, keeping a move only when the worst scaled Jacobian of the elements around the node
 gets better (a "smart" Laplacian). All candidate moves of a sweep are evaluated at once;
-moves that would worsen an element shared with another moved node are undone. Fixed nodes
+where moves of nodes sharing an element worsen it, all of them but the one that gained most
+are undone, again until no element is worse (an undo can leave an element with other moved
+nodes only, a combination no trial saw), so no element ends a sweep worse than it began it
+below the threshold. Fixed nodes
 (the skin, interfaces between tissues, bones) never move, so surfaces and labels are kept.
 """
 
@@ -229,10 +232,26 @@ def improve_quality(model: FEModel, fixed: np.ndarray, *, threshold: float = 0.2
         around = np.unique(adj.of_many(movers))
         new_sj = sj.copy()
         new_sj[around] = scaled_jacobians(nodes, tets[around])
-        # undo moves around elements that got worse through two nodes moving at once
-        worse = around[(new_sj[around] < sj[around] - 1e-9) & (new_sj[around] < threshold)]
-        if worse.size:
-            undo = np.intersect1d(np.unique(tets[worse]), movers)
+        # undo moves around elements that got worse through two nodes moving at once: in each
+        # such element all its moved nodes but the one whose move gained most, until none is
+        # worse (an undo can leave an element with other moved nodes only, which no trial saw)
+        gain = np.full(model.n_nodes, -np.inf)
+        gain[movers] = (best_q - current)[move]
+        moving = np.zeros(model.n_nodes, bool)
+        moving[movers] = True
+        while True:
+            worse = around[(new_sj[around] < sj[around] - 1e-9) & (new_sj[around] < threshold)]
+            if not worse.size:
+                break
+            corners = tets[worse]
+            still = moving[corners]
+            ranked = np.where(still, gain[corners], -np.inf)
+            keep = np.argmax(ranked, axis=1)
+            back = still.copy()
+            several = still.sum(axis=1) >= 2
+            back[np.flatnonzero(several), keep[several]] = False
+            undo = np.unique(corners[back])
+            moving[undo] = False
             nodes[undo] = old[np.searchsorted(movers, undo)]
             new_sj[around] = scaled_jacobians(nodes, tets[around])
         moved_any[movers] |= np.any(nodes[movers] != old, axis=1)

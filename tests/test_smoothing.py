@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 
 from iavca import FEModel
 from iavca.quality import scaled_jacobians
@@ -99,3 +100,19 @@ def test_interface_normals_from_known_faces_match_a_fresh_search():
     faces = interface_faces(model.tets, model.labels, model.n_nodes)
     moved = model.with_nodes(model.nodes_mm + np.array([1.0, -2.0, 0.5]))  # the same mesh elsewhere: same faces
     np.testing.assert_array_equal(interface_normals(moved, faces=faces), interface_normals(moved))
+
+
+@pytest.mark.parametrize("seed", [23, 27, 29])
+def test_smoothing_never_leaves_an_element_worse_than_it_was_below_the_threshold(seed):
+    """Every element ends at least as good as it started or at the threshold: the moves of a
+    sweep are evaluated one node at a time, and where moves sharing an element worsen it all
+    but the best are undone until no element is worse (undone once only, as before the
+    fourteenth session, these jittered blocks kept 3-7 elements worse than they started)."""
+    xyz, tets = block_mesh(7, jitter=0.3, seed=seed)
+    before = scaled_jacobians(xyz, tets)
+    model = FEModel.from_arrays(xyz, tets)
+    fixed = np.zeros(model.n_nodes, bool)
+    fixed[model.boundary_nodes] = True
+    result = improve_quality(model, fixed, threshold=0.3, sweeps=10, n_random=4, seed=seed)
+    after = scaled_jacobians(result.nodes_mm, tets)
+    assert result.moved > 0 and np.all(after >= np.minimum(before, 0.3) - 1e-9)

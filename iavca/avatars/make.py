@@ -30,7 +30,9 @@ from .surface import repair
 log = logging.getLogger(__name__)
 
 #: Bump when the individualization method changes results (invalidates cached avatars).
-METHOD_VERSION = 6
+#: 7: the smoothing's undo of moves that worsen an element keeps the best move of each such
+#: element and repeats until none is worse (fourteenth session), which changes the repair's path.
+METHOD_VERSION = 7
 
 
 def cache_dir() -> Path:
