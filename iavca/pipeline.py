@@ -67,16 +67,20 @@ REST_SJ_SHARE = 0.5
 IMPROVE_SWEEPS = 30
 IMPROVE_EDGES = 1.0
 IMPROVE_SKIN_EDGES = 0.25
-#: Between the volume restoration and the smoothing pass, the finishing pass optimizes the
+#: After the relaxation, the finishing pass optimizes the
 #: elements below scaled Jacobian 0.2 with the repair's solver (:func:`optimize_frame`): the
 #: simultaneous untangling and smoothing objective over them and OPTIMIZE_RINGS element rings,
 #: OPTIMIZE_ITERATIONS L-BFGS-B iterations, no node farther than OPTIMIZE_EDGES of its mean edge
 #: length, only the nodes the relaxation frees moving, the bones as obstacles; each element
-#: aims at 0.2, or OPTIMIZE_REST_SHARE of its rest scaled Jacobian if that is lower. The
-#: smoothing pass then moves node by node what the solver left (male_average's standard
-#: squat: 15,235 elements below 0.2 after the volume restoration; 11,653 after the solver and
-#: 8,248 after the smoothing, against 10,993 after the smoothing alone).
-OPTIMIZE_ITERATIONS = 300
+#: aims at 0.2, or OPTIMIZE_REST_SHARE of its rest scaled Jacobian if that is lower. Its
+#: objective is blind to size, so the volume restoration comes after it (female_small's small
+#: squat: soft volume +2.79 % with the restoration before it, -0.65 % after). The smoothing
+#: pass then moves node by node what is left (male_average's standard squat: 15,015 elements
+#: below 0.2 after the relaxation, 11,402 after the solver, 11,783 after the restoration and
+#: 8,005 after the smoothing, against 10,993 after the smoothing without the solver).
+#: (500 iterations: male_average's standard squat 0.96 % below 0.2 finished, 1.03 % with 300,
+#: for ~10 s more; with method-7 avatars.)
+OPTIMIZE_ITERATIONS = 500
 OPTIMIZE_RINGS = 1
 OPTIMIZE_EDGES = 1.0
 OPTIMIZE_REST_SHARE = 0.9
@@ -226,12 +230,20 @@ class Repositioner:
     def _finish(self, nodes: np.ndarray, shapes: PoseShapes, transforms, restore_volume: bool = True
                 ) -> tuple[np.ndarray, PoseShapes, int, tuple[ZoneChange, ...], np.ndarray | None]:
         """A single pose's finishing pass after the repair: the soft tissue's interior relaxed
-        (:meth:`_relax`), its volume restored (:mod:`iavca.volume`; unless not
-        ``restore_volume``), its poor elements optimized (:func:`optimize_frame`), then the
-        smoothing pass (:func:`improve_frame`). Returns (N, 3)
+        (:meth:`_relax`), its poor elements optimized (:func:`optimize_frame`), its volume
+        restored (:mod:`iavca.volume`; unless not ``restore_volume``), then the smoothing pass
+        (:func:`improve_frame`). Returns (N, 3)
         positions, their shapes, how many nodes the smoothing moved, what each region's
         restoration did and (N, 3) the restoration's offsets (mm; None when it did not run)."""
         nodes, shapes = self._relax(nodes, shapes, transforms)
+
+        def optimize(hold):
+            return optimize_frame(self.model.with_nodes(nodes), self.model.nodes_mm, self.edges_mm, ~self.relaxation_free, self.optimize_target,
+                                  sj=shapes.scaled_jacobians, obstacles=self.obstacles(nodes, transforms), hold=hold), None
+
+        done = self._holding_pushed(optimize, nodes, shapes, transforms, "the optimization pass")
+        if done is not None:
+            nodes, shapes = done[0], done[1]
         zones, bulge = (), None
         if restore_volume:
             def restore(hold):
@@ -242,14 +254,6 @@ class Repositioner:
             if done is not None:
                 bulge = done[0] - nodes
                 nodes, shapes, zones = done
-
-        def optimize(hold):
-            return optimize_frame(self.model.with_nodes(nodes), self.model.nodes_mm, self.edges_mm, ~self.relaxation_free, self.optimize_target,
-                                  sj=shapes.scaled_jacobians, obstacles=self.obstacles(nodes, transforms), hold=hold), None
-
-        done = self._holding_pushed(optimize, nodes, shapes, transforms, "the optimization pass")
-        if done is not None:
-            nodes, shapes = done[0], done[1]
 
         def smooth(hold):
             return improve_frame(self.model.with_nodes(nodes), self.parts, self.edges_mm, self.interfaces, hold=hold), None
