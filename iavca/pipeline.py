@@ -75,9 +75,10 @@ IMPROVE_SKIN_EDGES = 0.25
 #: aims at 0.2, or OPTIMIZE_REST_SHARE of its rest scaled Jacobian if that is lower. Its
 #: objective is blind to size, so the volume restoration comes after it (female_small's small
 #: squat: soft volume +2.79 % with the restoration before it, -0.65 % after). The smoothing
-#: pass then moves node by node what is left (male_average's standard squat: 15,015 elements
-#: below 0.2 after the relaxation, 11,402 after the solver, 11,783 after the restoration and
-#: 8,005 after the smoothing, against 10,993 after the smoothing without the solver).
+#: pass then moves node by node what is left (male_average's standard squat: 15,569 elements
+#: below 0.2 after the relaxation, 11,937 after the solver, 12,191 after the restoration and
+#: 8,149 after the smoothing; on the thirteenth session's avatar the smoothing without the
+#: solver left 10,993).
 #: (500 iterations: male_average's standard squat 0.96 % below 0.2 finished, 1.03 % with 300,
 #: for ~10 s more; with method-7 avatars.)
 OPTIMIZE_ITERATIONS = 500
