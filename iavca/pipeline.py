@@ -67,8 +67,8 @@ REST_SJ_SHARE = 0.5
 IMPROVE_SWEEPS = 30
 IMPROVE_EDGES = 1.0
 IMPROVE_SKIN_EDGES = 0.25
-#: After the relaxation, the finishing pass optimizes the
-#: elements below scaled Jacobian 0.2 with the repair's solver (:func:`optimize_frame`): the
+#: After the relaxation, the finishing pass optimizes the elements below scaled Jacobian 0.2
+#: with the repair's solver (:func:`optimize_frame`): the
 #: simultaneous untangling and smoothing objective over them and OPTIMIZE_RINGS element rings,
 #: OPTIMIZE_ITERATIONS L-BFGS-B iterations, no node farther than OPTIMIZE_EDGES of its mean edge
 #: length, only the nodes the relaxation frees moving, the bones as obstacles; each element
@@ -306,8 +306,8 @@ class Repositioner:
         relaxation and its repair have the posed bones as obstacles (:meth:`obstacles`,
         :mod:`iavca.contact`; a skinned mesh has none, and without them the relaxation pushed
         belly skin into the flexed thigh's femur), so the tries below are what is left for a
-        node the contact misses. If it pushed nodes into bone (the first try: more than ``UNREPAIRED_PUSHED_ABOVE``
-        before its repair, which is then skipped), the relaxation is tried again with them and
+        node the contact misses. If it pushed nodes into bone (the first try: more than
+        ``UNREPAIRED_PUSHED_ABOVE`` before its repair, which is then skipped), the relaxation is tried again with them and
         ``HOLD_RINGS`` rings of nodes around them held where they were (up to ``HOLD_TRIES``
         times, each holding what every earlier try pushed), and when no try with the skin free
         is kept, once more with all of the skin held (:meth:`tissue_relaxer`).
@@ -334,10 +334,10 @@ class Repositioner:
     def _relaxed(self, relaxer: InteriorRelaxer, nodes: np.ndarray, shapes: PoseShapes, transforms, how: str, *, give_up_above: int | None = None
                  ) -> tuple[np.ndarray, PoseShapes, np.ndarray, bool]:
         """One try of :meth:`_relax`: (N, 3) positions after ``relaxer`` and the repair of what
-        it inverted (both with the posed bones as obstacles) (which also lifts most nodes it pushed into bone out again; around what the
-        repair leaves inverted the nodes are put back where they started, ``UNDO_RINGS``, and
-        the repair runs again), their shapes,
-        (K,) the soft nodes then newly inside bone, and whether to keep it (fewer elements below
+        it inverted, both with the posed bones as obstacles (the repair also lifts out most
+        nodes the contact missed; around what the repair leaves inverted the nodes are put back
+        where they started, ``UNDO_RINGS``, and the repair runs again), their shapes, (K,) the
+        soft nodes then newly inside bone, and whether to keep it (fewer elements below
         the threshold than ``shapes``, none inverted, none pushed into bone); logged. With
         ``give_up_above``, a relaxation that pushes more soft nodes than that into bone is
         dropped before its repair (returned unrepaired, with those nodes)."""
