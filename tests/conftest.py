@@ -57,9 +57,27 @@ def make_model(n: int = 3, *, jitter: float = 0.0, first_node_id: int = 101, fir
     )
 
 
+def interior_free(model: FEModel) -> np.ndarray:
+    """(N,) bool: every node of ``model`` off its boundary (what a relaxation test frees)."""
+    free = np.ones(model.n_nodes, bool)
+    free[model.boundary_nodes] = False
+    return free
+
+
 @pytest.fixture
 def model() -> FEModel:
     return make_model(3, jitter=0.1)
+
+
+@pytest.fixture
+def knot() -> tuple[FEModel, FEModel, int]:
+    """(rest, posed, node): a 5 x 5 x 5 block whose interior node at (20, 20, 20) mm is
+    pushed through its neighbours to (32, 9, 23) (inverted elements)."""
+    xyz, tets = block_mesh(5, spacing=10.0)
+    centre = int(np.flatnonzero(np.all(xyz == 20.0, axis=1))[0])
+    moved = xyz.copy()
+    moved[centre] += np.array([12.0, -11.0, 3.0])
+    return FEModel.from_arrays(xyz, tets), FEModel.from_arrays(moved, tets), centre
 
 
 @pytest.fixture(scope="session", autouse=True)

@@ -3,11 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
-from conftest import block_mesh, inside_exhaustively, make_model
+from conftest import inside_exhaustively, interior_free, make_model
 from scipy.spatial import cKDTree
 
-from iavca import FEModel
 from iavca.contact import BoneSurface, Obstacles
 from iavca.quality import scaled_jacobians
 from iavca.relaxation import InteriorRelaxer
@@ -63,18 +61,12 @@ def test_planes_lie_at_the_nearest_surface_node_a_margin_out():
     np.testing.assert_allclose(obstacles.distances_mm(model.nodes_mm, probe), [10.0])
 
 
-def _interior(model: FEModel) -> np.ndarray:
-    free = np.ones(model.n_nodes, bool)
-    free[model.boundary_nodes] = False
-    return free
-
-
 def test_the_relaxation_keeps_free_nodes_out_of_an_obstacle_sliding_on_it():
     """The block moved down by 15 mm: without contact its interior follows rigidly and a layer
     of nodes ends 5 mm below the floor z = 0; with the floor as an obstacle every free node stays
     above it by the margin, those that touched it lying on it, the rest above."""
     model = make_model(5, jitter=0.1)
-    free = _interior(model)
+    free = interior_free(model)
     relaxer = InteriorRelaxer.fit(model, free)
     moved = model.nodes_mm - [0.0, 0.0, 15.0]
     floor = plane_obstacle(2, 0.0, model.n_nodes)
@@ -90,21 +82,11 @@ def test_the_relaxation_keeps_free_nodes_out_of_an_obstacle_sliding_on_it():
 
 def test_an_obstacle_nothing_touches_changes_nothing():
     model = make_model(5, jitter=0.1)
-    relaxer = InteriorRelaxer.fit(model, _interior(model))
+    relaxer = InteriorRelaxer.fit(model, interior_free(model))
     moved = model.nodes_mm.copy()
-    moved[_interior(model)] += np.random.default_rng(3).uniform(-2.0, 2.0, (int(_interior(model).sum()), 3))
+    moved[interior_free(model)] += np.random.default_rng(3).uniform(-2.0, 2.0, (int(interior_free(model).sum()), 3))
     floor = plane_obstacle(2, -100.0, model.n_nodes)
     assert np.array_equal(relaxer.relax(moved, iterations=5, obstacles=floor), relaxer.relax(moved, iterations=5))
-
-
-@pytest.fixture
-def knot():
-    """A block with one interior node pushed through its neighbours to x = 32 mm (rest: 20)."""
-    xyz, tets = block_mesh(5, spacing=10.0)
-    centre = np.flatnonzero(np.all(xyz == 20.0, axis=1))[0]
-    moved = xyz.copy()
-    moved[centre] += np.array([12.0, -11.0, 3.0])
-    return FEModel.from_arrays(xyz, tets), FEModel.from_arrays(moved, tets), centre
 
 
 def test_the_repair_untangles_without_crossing_an_obstacle(knot):

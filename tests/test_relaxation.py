@@ -4,16 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import make_model
+from conftest import interior_free, make_model
 from scipy.spatial.transform import Rotation
 
 from iavca.relaxation import InteriorRelaxer, nearest_rotations
-
-
-def _interior(model) -> np.ndarray:
-    free = np.ones(model.n_nodes, bool)
-    free[model.boundary_nodes] = False
-    return free
 
 
 def test_nearest_rotations_match_the_svd_also_for_inverted_matrices():
@@ -29,7 +23,7 @@ def test_nearest_rotations_match_the_svd_also_for_inverted_matrices():
 
 def test_a_rigid_motion_is_left_as_it_is():
     model = make_model(5, jitter=0.1)
-    relaxer = InteriorRelaxer.fit(model, _interior(model))
+    relaxer = InteriorRelaxer.fit(model, interior_free(model))
     moved = model.nodes_mm @ Rotation.from_rotvec([0.3, -0.5, 0.9]).as_matrix().T + np.array([10.0, -4.0, 2.5])
     np.testing.assert_allclose(relaxer.relax(moved), moved, atol=1e-9)
 
@@ -38,7 +32,7 @@ def test_a_squeezed_interior_relaxes_back_to_its_rest_shape_and_the_rest_stays()
     """With the boundary where it was at rest, the rest positions are the energy's only
     minimum: randomly displaced interior nodes go back to them; fixed nodes are untouched."""
     model = make_model(5, jitter=0.1)
-    free = _interior(model)
+    free = interior_free(model)
     rng = np.random.default_rng(1)
     squeezed = model.nodes_mm.copy()
     squeezed[free] += rng.uniform(-2.0, 2.0, (int(free.sum()), 3))

@@ -36,17 +36,6 @@ def test_energy_is_one_per_element_at_the_rest_shape_moved_rigidly():
     assert np.abs(grad).max() < 1e-6
 
 
-@pytest.fixture
-def knot():
-    """A block with one interior node pushed through its neighbours (inverted elements)."""
-    xyz, tets = block_mesh(5, spacing=10.0)
-    rest = FEModel.from_arrays(xyz, tets)
-    centre = np.flatnonzero(np.all(xyz == 20.0, axis=1))[0]
-    moved = xyz.copy()
-    moved[centre] += np.array([12.0, -11.0, 3.0])
-    return rest, FEModel.from_arrays(moved, tets), centre
-
-
 def test_untangle_region_repairs_the_knot_within_its_bound(knot):
     rest, posed, centre = knot
     fixed = interface_nodes(posed)
