@@ -54,16 +54,11 @@ class BoneSurface:
         """The obstacles for node positions ``nodes_mm`` (N, 3) whose bone nodes stay where
         they are: ``margin_mm`` (N,) each node's margin, ``inside((N, 3)) -> (K,)`` the soft
         nodes to keep out that are inside a bone at the given positions."""
+        from .volume import skin_normals  # area-weighted node normals of any triangles, not only the skin's
+
         nodes_mm = np.asarray(nodes_mm, float)
-        corners = nodes_mm[self.faces]
-        area_normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
-        normals = np.zeros_like(nodes_mm)
-        for k in range(3):
-            np.add.at(normals, self.faces[:, k], area_normals)
-        normals = normals[self.nodes]
-        normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-300)
         points = nodes_mm[self.nodes]
-        return Obstacles(points, normals, cKDTree(points), np.asarray(margin_mm, float), inside)
+        return Obstacles(points, skin_normals(nodes_mm, self.faces)[self.nodes], cKDTree(points), np.asarray(margin_mm, float), inside)
 
 
 @dataclass(frozen=True, eq=False)

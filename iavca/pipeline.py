@@ -317,7 +317,8 @@ class Repositioner:
         new_poor = (shapes.scaled_jacobians < threshold) & (self.assessor.rest_shapes.scaled_jacobians >= threshold)
         if np.count_nonzero(new_poor) <= RELAX_ABOVE_NEW_POOR * len(new_poor):
             return nodes, shapes
-        relaxed, trial, pushed, kept = self._relaxed(self.interior_relaxer, nodes, shapes, transforms, "", give_up_above=UNREPAIRED_PUSHED_ABOVE)
+        obstacles = self.obstacles(nodes, transforms)  # every try starts from ``nodes``
+        relaxed, trial, pushed, kept = self._relaxed(self.interior_relaxer, nodes, shapes, transforms, obstacles, "", give_up_above=UNREPAIRED_PUSHED_ABOVE)
         held = np.zeros(0, np.int64)
         for _ in range(HOLD_TRIES):
             if kept or not pushed.size:
@@ -325,24 +326,24 @@ class Repositioner:
             held = np.union1d(held, pushed)
             free = self.relaxation_free.copy()
             free[self.model.nodes_within(held, HOLD_RINGS)] = False
-            relaxed, trial, pushed, kept = self._relaxed(InteriorRelaxer.fit(self.model, free), nodes, shapes, transforms,
+            relaxed, trial, pushed, kept = self._relaxed(InteriorRelaxer.fit(self.model, free), nodes, shapes, transforms, obstacles,
                                                          f" with {held.size} pushed nodes held")
         if not kept:
-            relaxed, trial, pushed, kept = self._relaxed(self.tissue_relaxer, nodes, shapes, transforms, " with the skin held")
+            relaxed, trial, pushed, kept = self._relaxed(self.tissue_relaxer, nodes, shapes, transforms, obstacles, " with the skin held")
         return (relaxed, trial) if kept else (nodes, shapes)
 
-    def _relaxed(self, relaxer: InteriorRelaxer, nodes: np.ndarray, shapes: PoseShapes, transforms, how: str, *, give_up_above: int | None = None
-                 ) -> tuple[np.ndarray, PoseShapes, np.ndarray, bool]:
+    def _relaxed(self, relaxer: InteriorRelaxer, nodes: np.ndarray, shapes: PoseShapes, transforms, obstacles: Obstacles, how: str, *,
+                 give_up_above: int | None = None) -> tuple[np.ndarray, PoseShapes, np.ndarray, bool]:
         """One try of :meth:`_relax`: (N, 3) positions after ``relaxer`` and the repair of what
-        it inverted, both with the posed bones as obstacles (the repair also lifts out most
-        nodes the contact missed; around what the repair leaves inverted the nodes are put back
-        where they started, ``UNDO_RINGS``, and the repair runs again), their shapes, (K,) the
+        it inverted, both with the posed bones as ``obstacles`` (:meth:`obstacles` of ``nodes``;
+        the repair also lifts out most nodes the contact missed; around what the repair leaves
+        inverted the nodes are put back where they started, ``UNDO_RINGS``, and the repair runs
+        again), their shapes, (K,) the
         soft nodes then newly inside bone, and whether to keep it (fewer elements below
         the threshold than ``shapes``, none inverted, none pushed into bone); logged. With
         ``give_up_above``, a relaxation that pushes more soft nodes than that into bone is
         dropped before its repair (returned unrepaired, with those nodes)."""
         threshold = self.assessor.sj_threshold
-        obstacles = self.obstacles(nodes, transforms)
         relaxed = relaxer.relax(nodes, obstacles=obstacles)
         trial = self._moved_shapes(relaxed, nodes, shapes, transforms)
         if give_up_above is not None:

@@ -209,7 +209,7 @@ def test_what_the_repair_leaves_inverted_is_put_back_and_repaired_again(sitting,
         return out, out_shapes
 
     monkeypatch.setattr(Repositioner, "_repaired", first_leaves_one_inverted)
-    relaxed, trial, _, _ = rep._relaxed(rep.interior_relaxer, nodes, shapes, transforms, "")
+    relaxed, trial, _, _ = rep._relaxed(rep.interior_relaxer, nodes, shapes, transforms, rep.obstacles(nodes, transforms), "")
     back = rep.model.nodes_within(rep.model.tets[[element]], 1)
     assert len(calls) == 2
     assert np.array_equal(calls[1][back], nodes[back]) and not np.array_equal(calls[0][back], nodes[back])
