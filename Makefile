@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
 
-.PHONY: install test lint fuzz bench demo clean
+.PHONY: install test lint fuzz check-wheel bench demo clean
 
 install: $(BIN)/iavca
 
@@ -29,6 +29,11 @@ lint: install
 # each a success or a clean iavca error, never a crash, a hang or a file outside its folder.
 fuzz: install
 	IAVCA_FUZZ=full $(BIN)/python -m pytest -q -s tests/test_fuzz.py
+
+# The standalone install: the wheel alone in a fresh virtual environment makes an avatar and
+# reposes it (.ci/check-wheel; CI runs it after `make test`).
+check-wheel:
+	PYTHON=$(PYTHON) bash .ci/check-wheel
 
 bench: install
 	$(BIN)/python bench/bench_io.py

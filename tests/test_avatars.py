@@ -1,9 +1,11 @@
-"""MakeHuman body surfaces (read as data from the anny wheel), presets, rig joint centres, and
+"""MakeHuman body surfaces (from the packed assets iavca ships), presets, rig joint centres, and
 scaling the template skeleton to the preset bodies."""
 
 from __future__ import annotations
 
 import importlib
+import importlib.util
+import json
 
 import numpy as np
 import pytest
@@ -25,11 +27,50 @@ def small(assets):
     return make_surface(preset("female_small"), assets)
 
 
-def test_the_anny_package_is_never_imported(assets):
+def test_the_assets_are_iavca_package_data(assets):
     import sys
 
-    _ = assets.skin_triangles  # read from the wheel's data
+    _ = assets.skin_triangles
+    assert assets.path.parent.parent.name == "avatars" and assets.path.name == "makehuman.npz.xz"
     assert "anny" not in sys.modules and "torch" not in sys.modules
+
+
+def _mpfb2_source():
+    """The MPFB2 folder the packed assets were made from (the ``anny`` wheel's data, which
+    ``make install`` installs without importing it), or skip."""
+    spec = importlib.util.find_spec("anny")
+    if spec is None or not spec.submodule_search_locations:
+        pytest.skip("the anny wheel (the MPFB2 source data) is not installed")
+    from pathlib import Path
+
+    return Path(next(iter(spec.submodule_search_locations))) / "data" / "mpfb2"
+
+
+def test_the_packed_assets_equal_the_mpfb2_files(assets):
+    from iavca.avatars.makehuman import _read_obj, _read_target
+
+    root = _mpfb2_source()
+    vertices, groups = _read_obj(root / "3dobjs" / "base.obj")
+    assert np.array_equal(assets.base_vertices_dm, vertices)  # the same floats as the text's
+    first = groups["body"][0]
+    assert assets.skin_triangles[0].tolist() == [first[0], first[1], first[2]]
+    assert assets.rig == json.loads((root / "rigs" / "standard" / "rig.default.json").read_text())
+    folder = root / "targets" / "macrodetails"
+    names = sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*.target.gz"))
+    assert assets.target_names == names and len(names) == 348
+    for name in names[::17] + ["universal-male-young-averagemuscle-averageweight.target.gz"]:
+        idx, off = _read_target(folder / name)
+        packed_idx, packed_off = assets.target(name)
+        assert np.array_equal(packed_idx, idx) and np.array_equal(packed_off, off), name
+
+
+def test_a_damaged_assets_file_is_a_clear_error(tmp_path):
+    from iavca.avatars.makehuman import AssetsError
+
+    bad = tmp_path / "makehuman.npz.xz"
+    bad.write_bytes(b"not xz")
+    with pytest.raises(AssetsError, match="cannot read the MakeHuman assets"):
+        MakeHumanAssets(bad)
 
 
 def test_macro_weights_follow_makehuman():

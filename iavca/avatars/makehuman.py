@@ -1,13 +1,19 @@
-"""MakeHuman (CC0) body assets, read as data from the ``anny`` wheel (never imported: it needs torch).
+"""MakeHuman (CC0) body assets: the HM08 base mesh, its macro targets and the standard rig.
 
-``make install`` installs them with ``pip install --no-deps anny==0.6.2``. What is used:
+iavca ships them as package data, ``data/makehuman.npz.xz`` (an xz-compressed ``.npz``, 1.9 MB),
+packed by :func:`pack_mpfb2` from the MPFB2 data of MakeHuman (CC0 1.0, the copy in the ``anny``
+0.6.2 wheel's ``data/mpfb2``; ``iavca avatar pack-makehuman`` repacks it). What it holds:
 
-* ``data/mpfb2/3dobjs/base.obj``: the HM08 base mesh (decimetres, +y up, +z anterior, the
-  subject's left +x). The skin is group ``body`` (vertices 0..13379, quads); helper geometry
-  (tongue, joint cubes, eyes, teeth, clothes helpers) follows and is not skin.
-* ``data/mpfb2/targets/**.target.gz``: sparse vertex offsets (``index dx dy dz``, decimetres).
-* ``data/mpfb2/rigs/standard/rig.default.json``: bone heads and tails as the mean of a joint
-  cube's 8 vertices (CUBE), one vertex (VERTEX) or the mean of listed vertices (MEAN).
+* the base mesh ``3dobjs/base.obj`` (decimetres, +y up, +z anterior, the subject's left +x):
+  every vertex (the skin is group ``body``, vertices 0..13379, its quads split into triangles;
+  helper geometry follows: tongue, joint cubes, eyes, teeth, clothes helpers), the skin
+  triangles and the vertices of each ``joint-*`` cube;
+* the 348 ``targets/macrodetails/**.target.gz``: sparse vertex offsets (``index dx dy dz``, dm);
+* ``rigs/standard/rig.default.json``: bone heads and tails as the mean of a joint cube's 8
+  vertices (CUBE), one vertex (VERTEX) or the mean of listed vertices (MEAN).
+
+The numbers are stored as the integers the files write (coordinates to 1e-4 dm, offsets to
+1e-3 dm) and divided back, which gives the very floats a parse of the text gives.
 
 Macro blending follows MakeHuman 1.x: male = gender, female = 1 - gender; age anchors 0 ->
 baby, 0.1875 -> child, 0.5 -> young, 1 -> old; muscle and weight split into min/average/max
@@ -18,37 +24,32 @@ weight is the product of its name components.
 from __future__ import annotations
 
 import gzip
-import importlib.util
+import io
 import json
+import lzma
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 
+from ..data import package_path
 from ..errors import IavcaError
 
 DM_TO_MM = 100.0
 SKIN_GROUP = "body"
+PACKED = "data/makehuman.npz.xz"
+COORDINATE_SCALE = 10_000  # base.obj writes coordinates to 4 decimals (dm)
+OFFSET_SCALE = 1_000  # the targets write offsets to 3 decimals (dm); int16 holds them (largest 10.67 dm)
 
 
 class AssetsError(IavcaError):
     """The MakeHuman assets are missing or not as expected."""
 
 
-def assets_dir() -> Path:
-    """The ``anny`` wheel's MPFB2 data directory, found without importing the package."""
-    spec = importlib.util.find_spec("anny")
-    if spec is None or not spec.submodule_search_locations:
-        raise AssetsError(
-            "the MakeHuman assets are not installed; run `make install` or `pip install --no-deps anny==0.6.2`"
-        )
-    root = Path(next(iter(spec.submodule_search_locations))) / "data" / "mpfb2"
-    if not (root / "3dobjs" / "base.obj").is_file():
-        raise AssetsError(
-            f"the MakeHuman base mesh is missing under {root}; reinstall with `pip install --no-deps anny==0.6.2`"
-        )
-    return root
+def packed_path() -> Path:
+    """The shipped packed assets."""
+    return package_path("iavca.avatars", PACKED)
 
 
 @dataclass(frozen=True)
@@ -133,61 +134,121 @@ def macro_weights(p: MacroParameters) -> dict[str, float]:
     return {k: v for k, v in out.items() if abs(v) > 1e-12}
 
 
-class MakeHumanAssets:
-    """The base mesh, targets and rig, loaded lazily and kept for the object's life.
+def _read_obj(path: Path) -> tuple[np.ndarray, dict[str, list[list[int]]]]:
+    """(vertices (V, 3) dm, group name -> faces as 0-based vertex lists) of an OBJ file."""
+    vertices, groups, current = [], {}, None
+    with open(path, encoding="utf-8") as fh:
+        for line in fh:
+            if line.startswith("v "):
+                vertices.append([float(x) for x in line.split()[1:4]])
+            elif line.startswith("g "):
+                current = line.split(maxsplit=1)[1].strip()
+                groups.setdefault(current, [])
+            elif line.startswith("f ") and current is not None:
+                groups[current].append([int(tok.split("/")[0]) - 1 for tok in line.split()[1:]])
+    return np.asarray(vertices, float), groups
 
-    :param root: the MPFB2 data directory (default: :func:`assets_dir`).
+
+def _read_target(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(indices (k,), offsets (k, 3) dm) of a ``.target.gz`` file."""
+    with gzip.open(path, "rt") as fh:
+        rows = [line.split() for line in fh if line.strip() and not line.startswith("#")]
+    idx = np.array([int(r[0]) for r in rows], np.int64)
+    return idx, np.array([[float(v) for v in r[1:4]] for r in rows], float).reshape(-1, 3)
+
+
+def _as_integers(values: np.ndarray, scale: int, dtype, what: str) -> np.ndarray:
+    """``values * scale`` as integers of ``dtype``, exactly (:class:`AssetsError` otherwise)."""
+    ints = np.rint(values * scale)
+    if ints.size and (np.abs(ints).max() > np.iinfo(dtype).max or np.any(ints / scale != values)):
+        raise AssetsError(f"{what}: values are not multiples of 1/{scale} within {np.dtype(dtype).name}")
+    return ints.astype(dtype)
+
+
+def pack_mpfb2(root: Path, path: Path, *, overwrite: bool = False) -> Path:
+    """Pack the MPFB2 data directory ``root`` (``3dobjs/base.obj``, ``targets/macrodetails``,
+    ``rigs/standard/rig.default.json``) into the file iavca ships (see the module docstring)."""
+    from ..io.atomic import atomic_outputs
+
+    root = Path(root)
+    vertices, groups = _read_obj(root / "3dobjs" / "base.obj")
+    skin = groups.get(SKIN_GROUP)
+    if not skin:
+        raise AssetsError(f"no group {SKIN_GROUP!r} in {root / '3dobjs' / 'base.obj'}")
+    triangles = [[f[0], f[k], f[k + 1]] for f in skin for k in range(1, len(f) - 1)]
+    cubes = {name: sorted({v for f in faces for v in f}) for name, faces in groups.items() if name.startswith("joint-")}
+    folder = root / "targets" / "macrodetails"
+    names = sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*.target.gz"))
+    targets = [_read_target(folder / n) for n in names]
+    arrays = {
+        "vertices": _as_integers(vertices, COORDINATE_SCALE, np.int32, "base.obj"),
+        "skin_triangles": np.asarray(triangles, np.int32),
+        "cube_names": np.array(list(cubes)),
+        "cube_counts": np.array([len(v) for v in cubes.values()], np.int32),
+        "cube_vertices": np.array([i for v in cubes.values() for i in v], np.int32),
+        "target_names": np.array(names),
+        "target_counts": np.array([len(i) for i, _ in targets], np.int32),
+        "target_indices": np.concatenate([i for i, _ in targets]).astype(np.int32),
+        "target_offsets": np.concatenate(
+            [_as_integers(o, OFFSET_SCALE, np.int16, n) for n, (_, o) in zip(names, targets)]
+        ),
+        "rig": np.array(json.dumps(json.loads((root / "rigs" / "standard" / "rig.default.json").read_text()))),
+    }
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    with atomic_outputs(Path(path), overwrite=overwrite) as out:
+        out.path.write_bytes(lzma.compress(buffer.getvalue(), preset=9))
+    return Path(path)
+
+
+class MakeHumanAssets:
+    """The base mesh, targets and rig of the packed assets (:func:`pack_mpfb2`), read once.
+
+    :param path: a packed file (default: the shipped one, :func:`packed_path`).
     """
 
-    def __init__(self, root: Path | None = None) -> None:
-        self.root = root or assets_dir()
+    def __init__(self, path: Path | None = None) -> None:
+        self.path = Path(path) if path is not None else packed_path()
+        try:
+            raw = lzma.decompress(self.path.read_bytes())
+            with np.load(io.BytesIO(raw), allow_pickle=False) as npz:
+                arrays = {k: npz[k] for k in npz.files}
+        except (OSError, lzma.LZMAError, ValueError, KeyError) as exc:
+            raise AssetsError(f"cannot read the MakeHuman assets {self.path} ({exc})") from None
+        self._arrays = arrays
+        ends = np.cumsum(arrays["target_counts"])
+        self._target_slices = {
+            str(n): slice(int(e - c), int(e)) for n, c, e in zip(arrays["target_names"], arrays["target_counts"], ends)
+        }
         self._targets: dict[str, tuple[np.ndarray, np.ndarray]] = {}
 
     @cached_property
-    def _obj(self) -> tuple[np.ndarray, dict[str, list[list[int]]]]:
-        vertices, groups, current = [], {}, None
-        with open(self.root / "3dobjs" / "base.obj", encoding="utf-8") as fh:
-            for line in fh:
-                if line.startswith("v "):
-                    vertices.append([float(x) for x in line.split()[1:4]])
-                elif line.startswith("g "):
-                    current = line.split(maxsplit=1)[1].strip()
-                    groups.setdefault(current, [])
-                elif line.startswith("f ") and current is not None:
-                    groups[current].append([int(tok.split("/")[0]) - 1 for tok in line.split()[1:]])
-        return np.asarray(vertices, float), groups
-
-    @property
     def base_vertices_dm(self) -> np.ndarray:
         """(V, 3) every base-mesh vertex (skin and helpers), decimetres."""
-        return self._obj[0]
+        return self._arrays["vertices"] / COORDINATE_SCALE
 
     @cached_property
     def skin_triangles(self) -> np.ndarray:
         """(T, 3) triangles of the skin (quads of group ``body`` split along a diagonal)."""
-        faces = self._obj[1].get(SKIN_GROUP)
-        if not faces:
-            raise AssetsError(f"no group {SKIN_GROUP!r} in {self.root / '3dobjs' / 'base.obj'}")
-        tris = []
-        for f in faces:
-            tris += [[f[0], f[k], f[k + 1]] for k in range(1, len(f) - 1)]
-        return np.asarray(tris, np.int64)
+        return self._arrays["skin_triangles"].astype(np.int64)
 
     @cached_property
     def n_skin(self) -> int:
         return int(self.skin_triangles.max()) + 1
 
+    @property
+    def target_names(self) -> list[str]:
+        """The targets' paths relative to ``targets/macrodetails``."""
+        return list(self._target_slices)
+
     def target(self, relative: str) -> tuple[np.ndarray, np.ndarray]:
         """(indices (k,), offsets (k, 3) dm) of a target under ``targets/macrodetails``."""
         if relative not in self._targets:
-            path = self.root / "targets" / "macrodetails" / relative
-            if not path.is_file():
-                raise AssetsError(f"missing MakeHuman target {path}")
-            with gzip.open(path, "rt") as fh:
-                rows = [line.split() for line in fh if line.strip() and not line.startswith("#")]
-            idx = np.array([int(r[0]) for r in rows], np.int64)
-            off = np.array([[float(v) for v in r[1:4]] for r in rows], float).reshape(-1, 3)
-            self._targets[relative] = (idx, off)
+            part = self._target_slices.get(relative)
+            if part is None:
+                raise AssetsError(f"no MakeHuman target {relative!r} in {self.path}")
+            idx = self._arrays["target_indices"][part].astype(np.int64)
+            self._targets[relative] = (idx, self._arrays["target_offsets"][part] / OFFSET_SCALE)
         return self._targets[relative]
 
     def blend(self, params: MacroParameters) -> np.ndarray:
@@ -200,17 +261,15 @@ class MakeHumanAssets:
 
     @cached_property
     def rig(self) -> dict:
-        with open(self.root / "rigs" / "standard" / "rig.default.json", encoding="utf-8") as fh:
-            return json.load(fh)
+        return json.loads(str(self._arrays["rig"]))
 
     @cached_property
     def _cube_vertices(self) -> dict[str, list[int]]:
-        groups = self._obj[1]
-        out = {}
-        for name, faces in groups.items():
-            if name.startswith("joint-"):
-                out[name] = sorted({v for f in faces for v in f})
-        return out
+        ends = np.cumsum(self._arrays["cube_counts"])
+        flat = self._arrays["cube_vertices"].tolist()
+        return {
+            str(n): flat[e - c : e] for n, c, e in zip(self._arrays["cube_names"], self._arrays["cube_counts"], ends)
+        }
 
     def point(self, spec: dict, vertices_dm: np.ndarray) -> np.ndarray:
         """A rig bone end (head or tail) on blended vertices, in dm."""

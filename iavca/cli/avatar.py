@@ -84,6 +84,15 @@ def cmd_build_standard(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_pack_makehuman(args: argparse.Namespace) -> int:
+    from ..avatars.makehuman import pack_mpfb2, packed_path
+
+    overwrite = True if args.output is None else args.overwrite
+    path = pack_mpfb2(args.mpfb2, args.output or packed_path(), overwrite=overwrite)
+    print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
+    return 0
+
+
 def add_parser(sub) -> None:
     p = sub.add_parser("avatar", help="embedded avatars: make one, picture one, rebuild the standard anatomy")
     ss = p.add_subparsers(dest="avatar_command", metavar="SUBCOMMAND", required=True)
@@ -117,3 +126,11 @@ def add_parser(sub) -> None:
     s.add_argument("-o", "--output", type=Path, help="default: the package data file it replaces")
     s.add_argument("--overwrite", action="store_true")
     s.set_defaults(func=cmd_build_standard)
+    s = ss.add_parser(
+        "pack-makehuman",
+        help="maintainers: repack the shipped MakeHuman assets from an MPFB2 data folder (e.g. the anny wheel's)",
+    )
+    s.add_argument("mpfb2", type=Path, help="folder with 3dobjs/base.obj, targets/macrodetails, rigs/standard")
+    s.add_argument("-o", "--output", type=Path, help="default: the package data file it replaces")
+    s.add_argument("--overwrite", action="store_true")
+    s.set_defaults(func=cmd_pack_makehuman)
