@@ -45,6 +45,26 @@ def _pyvista():
     return pyvista
 
 
+def _legend(pv, plotter, entries: list[list]) -> None:
+    """A legend in the lower left: a square of each entry's colour and its name in black
+    (VTK colours an entry's text like its symbol, which leaves light colours unreadable on
+    white; the squares are icons instead, the text colour black)."""
+    from vtkmodules.vtkCommonDataModel import vtkImageData
+
+    legend = plotter.add_legend(
+        entries, bcolor="white", border=False, size=(0.42, min(0.9, 0.028 * len(entries))), loc="lower left", face=None
+    )
+    for i, (_, colour) in enumerate(entries):
+        rgb = (np.asarray(pv.Color(colour).int_rgb, np.uint8)).reshape(1, 1, 3)
+        image = pv.ImageData(dimensions=(8, 8, 1))
+        image.point_data["rgb"] = np.repeat(rgb.reshape(1, 3), 64, axis=0)
+        icon = vtkImageData()
+        icon.DeepCopy(image)
+        icon.GetPointData().SetScalars(icon.GetPointData().GetArray("rgb"))
+        legend.SetEntryIcon(i, icon)
+        legend.SetEntryColor(i, 0.0, 0.0, 0.0)
+
+
 @dataclass(frozen=True)
 class Panel:
     """One picture in a grid: a model (optionally at other node positions), coloured per
@@ -162,14 +182,7 @@ def render_panels(
             shown = set(np.unique(grid.cell_data["group"]).tolist())
             entries = [[name, panel.colors[g]] for g, name in panel.legend.items() if g in shown and g in panel.colors]
             if entries:
-                plotter.add_legend(
-                    entries,
-                    bcolor="white",
-                    border=False,
-                    size=(0.42, min(0.9, 0.028 * len(entries))),
-                    loc="lower left",
-                    face="rectangle",
-                )
+                _legend(pv, plotter, entries)
         plotter.add_text(panel.title, font_size=11, color="black")
         if panel.view_vector is not None:
             plotter.view_vector(tuple(float(c) for c in panel.view_vector), viewup=(0.0, 1.0, 0.0))

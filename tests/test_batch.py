@@ -205,3 +205,21 @@ def test_a_worker_that_keeps_dying_fails_its_cases_and_the_rest_finish(tmp_path,
     assert rows["male_average__lbs__standing"]["error"] == "" and rows["male_average__lbs__standing"]["frames"] == "1"
     assert not [p for p in (out / "cases").iterdir() if p.name.startswith(".")]
     client.wait_for_workers(2, timeout=60)  # the cluster heals for the next test
+
+
+def test_quality_targets_and_the_summary_picture(tmp_path):
+    from iavca.batch.run import _summary_png
+    from iavca.repositioning.targets import quality_targets
+
+    targets = {t.field: t for t in quality_targets()}
+    share = targets["share_sj_below_0_2"]
+    assert share.met(0.0099) and not share.met(0.010009) and not share.met(float("nan"))
+    assert share.label == "<= 1 %"
+    assert targets["soft_volume_change"].met(-0.029) and not targets["soft_volume_change"].met(-0.031)
+    assert targets["min_altitude_mm"].met(0.3) and not targets["min_altitude_mm"].met(0.29)
+    rows = [
+        {"case": "a", "inverted": 0, "share_sj_below_0_2": 0.004, "soft_volume_change": -0.01, "seconds": 3.0},
+        {"case": "b", "error": "missing"},  # a failed case: grey, no figures
+    ]
+    _summary_png(tmp_path, rows)
+    assert (tmp_path / "summary.png").stat().st_size > 10_000

@@ -19,6 +19,7 @@ import importlib.metadata
 import io
 import json
 import logging
+import math
 import os
 import shutil
 import time
@@ -29,6 +30,7 @@ from ..avatars.load import load_avatar
 from ..errors import InputError
 from ..io.atomic import atomic_outputs
 from ..repositioning.pipeline import improves, stream_positions
+from ..repositioning.targets import quality_targets
 from .plan import EXAMPLE_PLAN, Case, read_plan  # noqa: F401 - EXAMPLE_PLAN and read_plan: the batch's API
 
 log = logging.getLogger(__name__)
@@ -211,7 +213,7 @@ def clean_partial(out: Path) -> int:
 
 def write_summary(out: Path, cases: list[Case]) -> list[dict]:
     """``summary.csv`` (one row per case, read back from the case directories) and
-    ``summary.png`` (worst scaled Jacobian per case)."""
+    ``summary.png`` (each case's worst figures against the quality targets)."""
     rows = []
     for c in cases:
         try:
@@ -243,23 +245,56 @@ def write_summary(out: Path, cases: list[Case]) -> list[dict]:
     return rows
 
 
+def _figure(row: dict, field: str) -> float:
+    """A row's figure as a float (NaN when the case did not record it)."""
+    try:
+        return float(row.get(field, ""))
+    except (TypeError, ValueError):
+        return math.nan
+
+
 def _summary_png(out: Path, rows: list[dict]) -> None:
+    """``summary.png``: one panel per quality target (:mod:`iavca.repositioning.targets`) and
+    one for the seconds, a bar per case: its worst figure over its frames, red where it
+    misses the target (dashed line), grey where the case failed or did not record it."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    ok = [r for r in rows if not r.get("error")]
-    fig, ax = plt.subplots(figsize=(max(6.0, 0.35 * len(rows)), 4.0))
-    ax.bar(
-        range(len(ok)),
-        [float(r["min_scaled_jacobian"]) for r in ok],
-        color=["#c0504d" if int(r["inverted"]) else "#4f81bd" for r in ok],
+    targets = quality_targets()
+    cases = [r["case"] for r in rows]
+    fig, axes = plt.subplots(
+        1, len(targets) + 1, figsize=(2.7 * (len(targets) + 1) + 2.0, 1.2 + 0.22 * len(rows)), sharey=True
     )
-    ax.set_xticks(range(len(ok)), [r["case"] for r in ok], rotation=90, fontsize=6)
-    ax.axhline(0.0, color="black", linewidth=0.5)
-    ax.set_ylabel("worst scaled Jacobian")
-    ax.set_title("per case; red: inverted elements remain after the quality gate", fontsize=9)
+    y = range(len(rows))
+    for ax, t in zip(axes, targets):
+        values = [_figure(r, t.field) * t.unit_scale for r in rows]
+        colours = [
+            "#bbbbbb" if r.get("error") or math.isnan(v) else ("#4f81bd" if t.met(v / t.unit_scale) else "#c0504d")
+            for r, v in zip(rows, values)
+        ]
+        ax.barh(y, [0.0 if math.isnan(v) else v for v in values], color=colours)
+        for bound in (t.low, t.high, -t.high if t.symmetric else None):
+            if bound is not None:
+                ax.axvline(bound * t.unit_scale, color="black", linestyle="--", linewidth=0.8)
+        if not t.symmetric:
+            ax.set_xlim(left=0.0, right=max([1.0, *(1.15 * v for v in values if not math.isnan(v))]))
+        for k, v in zip(y, values):
+            ax.text(0.0 if math.isnan(v) else v, k, " n/a" if math.isnan(v) else f" {v:.4g}", va="center", fontsize=6)
+        ax.set_title(f"{t.title}\ntarget {t.label}", fontsize=8)
+        ax.tick_params(axis="x", labelsize=7)
+        ax.set_xlabel(t.unit or "count", fontsize=7)
+    seconds = [_figure(r, "seconds") for r in rows]
+    axes[-1].barh(y, [0.0 if math.isnan(v) else v for v in seconds], color="#9bbb59")
+    for k, v in zip(y, seconds):
+        axes[-1].text(0.0 if math.isnan(v) else v, k, "" if math.isnan(v) else f" {v:.0f}", va="center", fontsize=6)
+    axes[-1].set_title("time per case", fontsize=8)
+    axes[-1].set_xlabel("s", fontsize=7)
+    axes[-1].tick_params(axis="x", labelsize=7)
+    axes[0].set_yticks(list(y), cases, fontsize=7)
+    axes[0].invert_yaxis()
+    fig.suptitle("worst figure of each case; red: misses the target, grey: failed or not recorded", fontsize=9)
     fig.tight_layout()
     with atomic_outputs(out / "summary.png", overwrite=True) as staged:
         fig.savefig(staged.path, dpi=120)
