@@ -223,3 +223,18 @@ def test_quality_targets_and_the_summary_picture(tmp_path):
     ]
     _summary_png(tmp_path, rows)
     assert (tmp_path / "summary.png").stat().st_size > 10_000
+
+
+def test_a_batch_on_its_own_cluster_prints_no_dask_log(tmp_path, capfd):
+    from iavca.cli import main
+
+    plan = tmp_path / "plan.toml"
+    plan.write_text(
+        'resolution = "small"\ndeformers = ["lbs"]\nposes = ["standing"]\n[[avatars]]\npreset = "female_small"\n'
+    )
+    code = main(["batch", str(plan), "-o", str(tmp_path / "out"), "--workers", "1"])
+    captured = capfd.readouterr()
+    assert code == 0
+    assert "INFO" not in captured.err and "dashboard" not in captured.err and "Scheduler" not in captured.err
+    log = (tmp_path / "out" / "dask.log").read_text()
+    assert "Scheduler at" in log  # the scheduler's start, in the output directory's log instead

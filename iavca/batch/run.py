@@ -13,6 +13,7 @@ recorded as failed with that reason, and the others finish.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import hashlib
 import importlib.metadata
@@ -38,6 +39,8 @@ log = logging.getLogger(__name__)
 #: How many times the worker running an avatar's task may die before its cases are recorded as
 #: failed (each death the task is run again on a fresh worker).
 ALLOWED_WORKER_DEATHS = 3
+#: The file in the output directory that receives dask's log of a run on its own cluster.
+DASK_LOG = "dask.log"
 #: The small picture of each pose case that the contact sheet is made of.
 THUMBNAIL = "thumbnail.png"
 #: The worst quality figures of a case, as ``case.json``'s ``quality`` and ``summary.csv`` name them.
@@ -354,8 +357,16 @@ def start_client(workers: int, scheduler: str | None):
     # a task whose worker died this many times is given up (KilledWorker) and its cases recorded
     # as failed: a worker killed by the system for memory would be killed again
     dask.config.set({"distributed.scheduler.allowed-failures": ALLOWED_WORKER_DEATHS - 1})
+    # the worker processes log warnings only (on the terminal: their stderr is ours); this
+    # process's dask log is left to dask_logs_to (silence_logs would reset its handler to WARNING)
+    dask.config.set({"distributed.nanny.pre-spawn-environ.DASK_LOGGING__DISTRIBUTED": "warning"})
     cluster = LocalCluster(
-        n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None, silence_logs=logging.WARNING
+        n_workers=workers,
+        threads_per_worker=1,
+        processes=True,
+        dashboard_address=None,
+        scheduler_kwargs={"dashboard_address": ":0"},  # no dashboard; its HTTP routes on a free port, not 8787
+        silence_logs=False,
     )
     return Client(cluster), cluster
 
@@ -369,10 +380,8 @@ def run_batch(
     progress: bool = True,
     client=None,
 ) -> tuple[list[dict], int]:
-    """Run a plan; returns (summary rows, number of failed cases)."""
-    from dask.distributed import as_completed
-    from rich.progress import Progress
-
+    """Run a plan; returns (summary rows, number of failed cases). The new cluster's logs go
+    to ``OUTDIR/dask.log``."""
     cases = read_plan(plan)
     out = Path(out)
     (out / "cases").mkdir(parents=True, exist_ok=True)
@@ -392,8 +401,43 @@ def run_batch(
         len(pending),
     )
     own = None
-    if client is None and pending:
-        client, own = start_client(workers, scheduler)
+    with contextlib.ExitStack() as stack:
+        if client is None and pending:
+            stack.enter_context(dask_logs_to(out / DASK_LOG))
+            client, own = start_client(workers, scheduler)
+        _run_pending(client, own, pending, cases, out, skipped, progress)
+    clean_partial(out)  # what workers killed on the way left behind
+    rows = write_summary(out, cases)
+    failed = sum(1 for r in rows if r.get("error"))
+    return rows, failed
+
+
+@contextlib.contextmanager
+def dask_logs_to(path: Path):
+    """dask's and distributed's log records (the scheduler's start, the workers' registration:
+    INFO) go to the file ``path`` instead of the terminal while the block runs."""
+    handler = logging.FileHandler(path, encoding="utf-8", delay=True)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(name)s %(levelname)s: %(message)s"))
+    loggers = [logging.getLogger(name) for name in ("distributed", "dask")]
+    saved = [(lg.propagate, lg.level) for lg in loggers]
+    for lg in loggers:
+        lg.addHandler(handler)
+        lg.propagate = False
+        lg.setLevel(logging.INFO)
+    try:
+        yield path
+    finally:
+        for lg, (propagate, level) in zip(loggers, saved):
+            lg.removeHandler(handler)
+            lg.propagate, lg.level = propagate, level
+        handler.close()
+
+
+def _run_pending(client, own, pending: dict, cases: list[Case], out: Path, skipped: int, progress: bool) -> None:
+    """Submit one task per pending (avatar, deformer) group and record each as it completes."""
+    from dask.distributed import as_completed
+    from rich.progress import Progress
+
     try:
         if pending:
             futures = [
@@ -422,7 +466,3 @@ def run_batch(
         if own is not None:
             client.close()
             own.close()
-    clean_partial(out)  # what workers killed on the way left behind
-    rows = write_summary(out, cases)
-    failed = sum(1 for r in rows if r.get("error"))
-    return rows, failed
