@@ -1,7 +1,9 @@
 """Embedded avatars: every preset at both resolutions, then a sweep of random parametric bodies.
 
 Prints, per preset and resolution: nodes, tets, labels, total volume against mass / 1.01 kg/L,
-bone volume share, quality (inverted, share below scaled Jacobian 0.2, min dihedral), time to
+bone volume share, quality (inverted, share below scaled Jacobian 0.2, min dihedral), the
+explicit time step (smallest altitude, elements below 0.5 mm, the step over the deformable
+tissues at their wave speeds, the mass LS-DYNA's DT2MS would add to run at 0.3 us), time to
 make (uncached); then the sweep's worst figures. Usage:
 
     .venv/bin/python bench/bench_avatars.py [--sweep N] [--resolution small|standard|both] [--png DIR]
@@ -19,6 +21,7 @@ from iavca.avatars.bodies import BODY_DENSITY_KG_PER_L, BodySpec, preset, preset
 from iavca.avatars.make import make_individual
 from iavca.avatars.store import load
 from iavca.errors import InputError
+from iavca.io.materials import explicit_time_step, load_materials
 from iavca.mesh.quality import assess, signed_volumes
 
 
@@ -37,6 +40,7 @@ def row(name: str, spec: BodySpec, resolution: str, png_dir: str | None) -> dict
     model, report = make_individual(spec, resolution, title=name)
     seconds = time.perf_counter() - start
     q = assess(model)
+    step = explicit_time_step(model, load_materials(), target_us=0.3)
     total, bone_share, named = volumes(model, std)
     expected = spec.mass_kg / BODY_DENSITY_KG_PER_L
     if png_dir:
@@ -55,6 +59,10 @@ def row(name: str, spec: BodySpec, resolution: str, png_dir: str | None) -> dict
         inverted=q.n_inverted,
         below=q.share_sj_below_threshold,
         min_dihedral=q.min_dihedral_deg,
+        min_altitude=q.min_altitude_mm,
+        below_half_mm=int(q.altitudes_below_mm["0.5"]),
+        dt_us=step.dt_us,
+        added_mass=step.added_mass_share,
         inverted_before=report.inverted_before_repair,
         seconds=seconds,
         named=named,
@@ -64,16 +72,18 @@ def row(name: str, spec: BodySpec, resolution: str, png_dir: str | None) -> dict
 def print_rows(rows: list[dict]) -> None:
     print(
         "| avatar | resolution | nodes | tets | labels | volume L (mass/1.01) | bone "
-        "share | inverted (before repair) | SJ < 0.2 | min dihedral deg | time s |"
+        "share | inverted (before repair) | SJ < 0.2 | min dihedral deg | min altitude mm | < 0.5 mm "
+        "| dt us | added mass at 0.3 us | time s |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
             f"| {r['name']} | {r['resolution']} | {r['nodes']:,} | {r['tets']:,} "
             f"| {r['labels']} | {r['volume_l']:.1f} ({r['expected_l']:.1f}, "
             f"{100 * (r['volume_l'] / r['expected_l'] - 1):+.1f} %) | "
             f"{100 * r['bone_share']:.1f} % | {r['inverted']} ({r['inverted_before']}) | "
-            f"{100 * r['below']:.2f} % | {r['min_dihedral']:.2f} | {r['seconds']:.1f} |"
+            f"{100 * r['below']:.2f} % | {r['min_dihedral']:.2f} | {r['min_altitude']:.3f} | "
+            f"{r['below_half_mm']:,} | {r['dt_us']:.3f} | {100 * r['added_mass']:.4f} % | {r['seconds']:.1f} |"
         )
 
 
@@ -145,6 +155,9 @@ def main() -> None:
             f"\nworst: inverted {max(r['inverted'] for r in sweep)}, "
             f"SJ < 0.2 {100 * max(r['below'] for r in sweep):.2f} %, "
             f"min dihedral {min(r['min_dihedral'] for r in sweep):.2f} deg, "
+            f"min altitude {min(r['min_altitude'] for r in sweep):.3f} mm "
+            f"({max(r['below_half_mm'] for r in sweep)} elements below 0.5 mm at most), "
+            f"dt {min(r['dt_us'] for r in sweep):.3f} us, "
             f"slowest {max(r['seconds'] for r in sweep):.1f} s ({worst['name']})"
         )
 

@@ -26,13 +26,15 @@ def female_small():
 
 
 @pytest.mark.parametrize(
-    "resolution, lo, hi, tets, share",
+    "resolution, lo, hi, tets, share, needles",
     [
-        ("small", 5_000, 15_000, (0, 100_000), 0.02),  # shipped: 1.42 %, 0.15 %
-        ("standard", 150_000, 180_000, (850_000, 950_000), 0.005),
+        ("small", 5_000, 15_000, (0, 100_000), 0.02, 5),  # shipped: 1.21 %; 5 elements at the chin below 0.5 mm
+        # shipped: 156,865 nodes, 828,322 tets (an even skin: fewer tiny elements than the report's
+        # 160,038 / 869,993), 0.004 %, smallest altitude 0.574 mm, dihedral 10.4 deg
+        ("standard", 150_000, 180_000, (800_000, 950_000), 0.005, 0),
     ],
 )
-def test_standard_anatomy_sizes_labels_and_quality(resolution, lo, hi, tets, share):
+def test_standard_anatomy_sizes_labels_and_quality(resolution, lo, hi, tets, share, needles):
     std = load(resolution)
     model = std.model()
     assert lo <= model.n_nodes <= hi and tets[0] <= model.n_elements <= tets[1]
@@ -56,6 +58,11 @@ def test_standard_anatomy_sizes_labels_and_quality(resolution, lo, hi, tets, sha
     q = assess(model)
     assert q.n_inverted == 0
     assert q.share_sj_below_threshold <= share
+    # an explicit solver's step: no element below 0.5 mm altitude or 5 deg (the build's edge collapse)
+    from iavca.mesh.collapse import needles as needle_elements
+
+    assert len(needle_elements(model.nodes_mm, model.tets, 0.5, np.radians(5.0))) <= needles
+    assert q.min_dihedral_deg >= 5.0 and q.min_altitude_mm >= (0.5 if needles == 0 else 0.35)
     from iavca.avatars.caps import drop_caps
 
     assert np.count_nonzero(~drop_caps(std.nodes_mm, std.tets)) <= 20  # the build removed the flat tets on the skin

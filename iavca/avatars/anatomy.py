@@ -34,7 +34,7 @@ CLEARANCE_MM = 3.0
 #: Half heights of the vertebral bodies and of the discs, in level spacings (soft tissue between:
 #: discs are surfaces, so that each is one piece, found by the joint-centre and part rules).
 VERTEBRA_HALF_HEIGHT = 0.29
-DISC_HALF_HEIGHT = 0.10
+DISC_HALF_HEIGHT = 0.09  # 0.10 left a cervical disc 0.49 mm from its vertebra (a needle between)
 #: The spinal cord's axis behind the vertebral bodies' back at T12/L1, C7/T1 and C4 (mm): the
 #: canal between (the back of the standard body is only ~21 mm behind the T12 body).
 CORD_BEHIND_BODIES_MM = (8.5, 10.0, 8.0)

@@ -28,6 +28,8 @@ class Resolution:
     labels_only: tuple[str, ...] = ()  # tissues labelled after meshing at this resolution (too thin for its elements)
     region_min_radius_mm: float = 0.0  # a labelled region's tube radius / semi-axes at least this
     min_knee_space_mm: float = 0.0  # the tibial plateau at least this far below the femoral condyles
+    needle_altitude_mm: float = 0.0  # elements below this altitude lose a short edge after meshing (0: none)
+    needle_dihedral_deg: float = 0.0  # ... or below this dihedral angle
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "labels_only", tuple(self.labels_only))

@@ -20,10 +20,16 @@ Steps, each a function below:
    ``tissues.toml``) and quality-constrained node moves (:mod:`iavca.mesh.smoothing`): free nodes
    anywhere, interface nodes along their interface, the MakeHuman skin vertices never (a
    clustered skin's vertices slide along it too: they are embedded in the MakeHuman skin
-   afterwards).
+   afterwards);
+6. the elements still below ``needle_altitude_mm`` or ``needle_dihedral_deg`` (an explicit
+   solver's time step) lose a short edge (:mod:`iavca.mesh.collapse`) where that keeps every
+   surface and the mesh valid.
 
-The ``standard`` resolution keeps all 13,380 MakeHuman skin vertices as its first nodes; the
-``small`` one uses a decimated, relaxed skin of a few thousand vertices.
+The ``standard`` resolution meshes a skin of 40,000 evenly clustered vertices (MakeHuman's own
+13,380 have edges down to 0.3 mm at the eyelids, lips, ears and finger webs, and TetGen split
+the skin further there: 34,433 elements below 0.5 mm altitude); the ``small`` one uses a
+decimated, relaxed skin of a few thousand vertices. Either skin is embedded in the MakeHuman
+skin afterwards, for the individualization.
 """
 
 from __future__ import annotations
@@ -37,7 +43,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..errors import OptionalDependencyError
-from ..mesh.model import FEModel
+from ..mesh.collapse import collapse_needles
+from ..mesh.model import FEModel, outer_faces
 from ..mesh.quality import assess
 from ..mesh.smoothing import improve_quality, interface_normals
 from . import anatomy
@@ -103,6 +110,32 @@ def coarse_skin(
         v = original.find_closest_cell(v + 0.5 * step, return_closest_point=True)[1]
     v, moved = repair(v, f, radius_mm=15.0)
     log.info("coarse skin: %d vertices, %d triangles (%d moved to remove self-intersections)", len(v), len(f), moved)
+    return v, f
+
+
+def even_skin(
+    vertices: np.ndarray, triangles: np.ndarray, n: int, *, subdivisions: int = 3
+) -> tuple[np.ndarray, np.ndarray]:
+    """A skin of ``n`` evenly spread vertices on the given one (more than it has): the surface
+    subdivided ``subdivisions`` times, its vertices clustered into ``n`` Voronoi cells of about
+    equal area (pyacvd's ACVD) and the cells' dual mesh taken, then :func:`.surface.repair`.
+
+    MakeHuman's skin has 72 edges below 0.5 mm (eyelids, lips, ears, finger webs): any tet on
+    such an edge has an altitude below it. 40,000 clustered vertices give edges of 2.3-10 mm
+    (median 6.9) and triangles whose smallest altitude is 1.8 mm.
+    """
+    try:
+        import pyacvd
+    except ImportError as exc:
+        raise OptionalDependencyError("pyacvd", "an even standard skin", "mesher") from exc
+    clustering = pyacvd.Clustering(polydata(vertices, triangles))
+    clustering.subdivide(subdivisions)
+    clustering.cluster(n)
+    mesh = clustering.create_mesh()
+    v = np.asarray(mesh.points, float)
+    f = np.asarray(mesh.faces).reshape(-1, 4)[:, 1:].astype(np.int64)
+    v, moved = repair(v, f)
+    log.info("even skin: %d vertices, %d triangles (%d moved to remove self-intersections)", len(v), len(f), moved)
     return v, f
 
 
@@ -259,7 +292,8 @@ def build(
     body = body or standard_body(assets)
     skin_v, skin_f = body.surface.vertices_mm, body.surface.triangles
     if res.skin_vertices:
-        skin_v, skin_f = coarse_skin(skin_v, skin_f, res.skin_vertices)
+        remesh = coarse_skin if res.skin_vertices < len(skin_v) else even_skin
+        skin_v, skin_f = remesh(skin_v, skin_f, res.skin_vertices)
     placed = anatomy.place(
         body.joints_mm,
         body.heads_mm,
@@ -282,8 +316,9 @@ def build(
     keep = drop_caps(nodes, tets)  # flat tets on the skin: no node move can mend them
     tets, regions = tets[keep], labels[keep]
     n_skin = len(skin_v)
+    joint_index = np.arange(n_skin, n_skin + len(inserted))
     fixed = np.zeros(len(nodes), bool)
-    fixed[n_skin : n_skin + len(inserted)] = True  # the joint centres
+    fixed[joint_index] = True  # the joint centres
     pinned = fixed.copy()  # for the node moves: the skin too, unless clustered (its vertices are embedded after)
     pinned[:n_skin] = res.skin_vertices == 0
     before = assess(_labelled(nodes, tets, regions, placed, res))
@@ -294,6 +329,20 @@ def build(
         nodes = improve_quality(
             model, pinned, sweeps=res.smoothing_sweeps, normals=interface_normals(model, materials=regions)
         ).nodes_mm
+    if res.needle_altitude_mm > 0:  # what node moves cannot mend: a short edge collapsed
+        on_boundary = np.zeros(len(nodes), bool)
+        on_boundary[outer_faces(tets, len(nodes)).ravel()] = True
+        collapsed = collapse_needles(
+            nodes,
+            tets,
+            regions,
+            fixed,
+            on_boundary,
+            min_altitude_mm=res.needle_altitude_mm,
+            min_dihedral_deg=res.needle_dihedral_deg,
+        )
+        nodes, tets, regions = collapsed.nodes_mm, collapsed.tets, collapsed.labels
+        joint_index = collapsed.new_of_old[joint_index]
     model = _labelled(nodes, tets, regions, placed, res)
     after = assess(model)
     log.info(
@@ -304,7 +353,7 @@ def build(
         before.n_inverted,
         after.n_inverted,
     )
-    node_of = dict(zip(inserted, range(n_skin, n_skin + len(inserted))))
+    node_of = dict(zip(inserted, joint_index.tolist()))
     tree = cKDTree(nodes)
     joint_nodes = np.array(
         [node_of[name] if name in node_of else int(tree.query(xyz)[1]) for name, xyz in body.joints_mm.items()]
