@@ -6,6 +6,7 @@ import json
 
 import h5py
 import numpy as np
+import pytest
 from lxml import etree
 
 from iavca.avatars.store import load
@@ -364,3 +365,33 @@ def test_an_optimization_that_inverts_an_element_is_left_out():
     after = scaled_jacobians(moved, posed.tets)
     assert after.min() <= 0 and before.min() > 0
     np.testing.assert_array_equal(without_new_inversions(posed, moved, after, before), posed.nodes_mm)
+
+
+def test_a_pose_by_coordinate_values_and_the_coordinate_list(tmp_path, capsys):
+    import json
+
+    from iavca.cli import main
+    from iavca.skeleton.model import Skeleton
+
+    assert main(["skeleton", "coordinates", "--json"]) == 0
+    listed = {r["name"]: r for r in json.loads(capsys.readouterr().out)}
+    assert listed["knee_angle_r"]["unit"] == "deg" and listed["pelvis_ty"]["unit"] == "m"
+    assert listed["knee_angle_r"]["min"] < -100 < listed["knee_angle_r"]["max"]
+    assert len(listed) == len(Skeleton().coordinates)
+    out = tmp_path / "out"
+    argv = ["repose", "preset:female_small", "--resolution", "small", "--no-png", "--no-improve"]
+    assert main([*argv, "--set", "hip_flexion_r=90", "--set", "knee_angle_r=-100", "-o", str(out)]) == 0
+    from iavca.skeleton.motion import read_motion
+
+    applied = read_motion(out / "set.mot")  # the values the pose was made with, in degrees
+    assert applied.column("knee_angle_r")[0] == pytest.approx(-100.0)
+    assert applied.column("hip_flexion_r")[0] == pytest.approx(90.0)
+    assert applied.column("knee_angle_l")[0] == pytest.approx(0.0)  # the others at their defaults
+    record = json.loads((out / "quality.json").read_text())["records"]
+    assert [r["pose"] for r in record] == ["set"] and record[0]["n_inverted"] == 0
+    # a malformed value or an unknown name: a clear error before any work, nothing written
+    capsys.readouterr()
+    assert main([*argv, "--set", "knee_angle_r", "-o", str(tmp_path / "bad")]) == 1
+    assert "--set" in capsys.readouterr().err and not (tmp_path / "bad").exists()
+    assert main([*argv, "--set", "knee_angel_r=-90", "-o", str(tmp_path / "bad")]) == 1
+    assert "knee_angle_r" in capsys.readouterr().err  # the close-name suggestion

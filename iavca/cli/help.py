@@ -39,6 +39,7 @@ examples:
 examples:
   iavca repose preset:female_small --resolution small --pose sitting -o out
   iavca repose body.k --motion walk.mot --map rajagopal --stride 2 -o out
+  iavca repose preset:male_average --set hip_flexion_r=90 --set knee_angle_r=-100 -o out
 A .mot is read in the units its header states (inDegrees=yes|no; radians when it says nothing).""",
     "batch": """\
 examples:
@@ -54,6 +55,11 @@ examples:
     "skeleton scale": """\
 examples:
   iavca skeleton scale preset:female_small -o female_small.osim""",
+    "skeleton coordinates": """\
+examples:
+  iavca skeleton coordinates
+  iavca skeleton coordinates --osim LaiUhlrich2022_scaled.osim --json
+Rotations in degrees, translations in metres: the units iavca repose --set takes.""",
 }
 
 

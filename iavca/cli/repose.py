@@ -73,16 +73,45 @@ def _frames(skeleton, args):
         out.append((Path(args.motion).stem, times, frames, True))
     for name in args.pose or []:
         out.append((name, *pose_frames(skeleton, name), False))
+    if args.set:
+        from ..repositioning.pipeline import set_frames
+
+        out.append(("set", *set_frames(skeleton, parse_settings(args.set), strict=args.strict_ranges), False))
+    return out
+
+
+def parse_settings(items: list[str]) -> dict[str, float]:
+    """``--set NAME=VALUE`` arguments as coordinate name -> value (degrees or metres)."""
+    out = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        try:
+            value = float(text)
+        except ValueError:
+            value = float("nan")
+        if not sep or not name.strip() or not np.isfinite(value):
+            raise InputError(
+                "a coordinate value is malformed",
+                field="--set",
+                expected="NAME=VALUE, e.g. knee_angle_r=-90",
+                actual=item,
+            )
+        out[name.strip()] = value
     return out
 
 
 def cmd_repose(args: argparse.Namespace) -> int:
     from ..io.atomic import staged_directory
 
-    if not args.pose and not args.motion:
+    if not args.pose and not args.motion and not args.set:
         raise InputError(
-            "say what to repose to", field="--pose/--motion", expected="a named pose or a .mot file", actual="neither"
+            "say what to repose to",
+            field="--pose/--motion/--set",
+            expected="a named pose, a .mot file or coordinate values",
+            actual="none",
         )
+    if args.set:
+        parse_settings(args.set)  # malformed values fail now, not after the avatar is fitted
     start = time.perf_counter()
     workers = args.workers
     if workers < 1:
@@ -186,6 +215,13 @@ def add_parser(sub) -> None:
         "--pose", action="append", help="a named pose: standing, walking, running, sitting, squatting (repeatable)"
     )
     p.add_argument("--motion", type=Path, help="an OpenSim .mot motion")
+    p.add_argument(
+        "--set",
+        action="append",
+        metavar="NAME=VALUE",
+        help="a pose by coordinate values, degrees for rotations, metres for translations (repeatable; "
+        "the pose 'set'; the others at their defaults; iavca skeleton coordinates lists them)",
+    )
     p.add_argument(
         "--map", help="coordinate map of another model's motion (shipped name, e.g. rajagopal, or a TOML file)"
     )

@@ -73,8 +73,49 @@ def cmd_show(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_coordinates(args: argparse.Namespace) -> int:
+    import json
+
+    from ..skeleton.model import Skeleton
+    from .tables import format_table
+
+    _opensim_log_follows_ours()
+    skeleton = Skeleton(args.osim)
+    rows = [
+        {
+            "name": c.name,
+            "joint": c.joint,
+            "unit": "deg" if c.rotational else "m",
+            "min": c.from_si(c.range[0]),
+            "max": c.from_si(c.range[1]),
+            "default": c.from_si(c.default),
+            "locked": c.locked,
+            "coupled": c.dependent,
+        }
+        for c in skeleton.coordinates.values()
+    ]
+    if args.json:
+        print(json.dumps(rows, indent=2))
+        return 0
+    table = [
+        [
+            r["name"],
+            r["joint"],
+            r["unit"],
+            f"{r['min']:g}",
+            f"{r['max']:g}",
+            f"{r['default']:g}",
+            "locked" if r["locked"] else "coupler" if r["coupled"] else "--set",
+        ]
+        for r in rows
+    ]
+    print(format_table(table, ("coordinate", "joint", "unit", "min", "max", "default", "set by")))
+    print(f"{len(rows)} coordinates of {skeleton.name}")
+    return 0
+
+
 def add_parser(sub) -> None:
-    p = sub.add_parser("skeleton", help="the OpenSim template skeleton: scale, show")
+    p = sub.add_parser("skeleton", help="the OpenSim template skeleton: scale, show, list its coordinates")
     ss = p.add_subparsers(dest="skeleton_command", metavar="SUBCOMMAND", required=True)
     s = ss.add_parser(
         "scale", help="scale the template to an avatar's joint centres and mass", **epilog("skeleton scale")
@@ -94,3 +135,11 @@ def add_parser(sub) -> None:
     s.add_argument("--overwrite", action="store_true", help="replace OUTPUT if it exists")
     s.add_argument("--osim", type=Path, help="the model (default: the iavca template)")
     s.set_defaults(func=cmd_show)
+    s = ss.add_parser(
+        "coordinates",
+        help="list a model's coordinates: range of motion, default, unit (what repose --set takes)",
+        **epilog("skeleton coordinates"),
+    )
+    s.add_argument("--osim", type=Path, help="the model (default: the iavca template)")
+    s.add_argument("--json", action="store_true", help="as JSON")
+    s.set_defaults(func=cmd_coordinates)

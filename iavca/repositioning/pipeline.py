@@ -200,6 +200,13 @@ def pose_frames(skeleton, name: str) -> tuple[list[float], list]:
     return [0.0], [frames[len(frames) // 2]]
 
 
+def set_frames(skeleton, values: Mapping[str, float], *, strict: bool = False) -> tuple[list[float], list]:
+    """([0.0], [resolved values]) of a pose given by coordinate values (degrees for rotations,
+    metres for translations; the others at their defaults), clamped to the ranges of motion
+    unless ``strict`` (then :class:`~iavca.skeleton.model.PoseError`)."""
+    return [0.0], [skeleton.resolve(values, degrees=True, strict=strict)]
+
+
 def motion_frames(
     skeleton,
     path,
