@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import Delaunay
 
-from iavca.mesh.collapse import collapse_needles, needles
-from iavca.mesh.metrics import altitudes, signed_volumes
+from iavca.mesh.collapse import collapse_needles
+from iavca.mesh.metrics import altitudes, needle_elements, signed_volumes
 from iavca.mesh.model import outer_faces
 
 
@@ -60,4 +60,4 @@ def test_a_fixed_node_is_never_merged_away():
     fixed = np.ones(len(nodes), bool)  # nothing may go
     out = collapse_needles(nodes, tets, labels, fixed, on_boundary, min_altitude_mm=0.5, min_dihedral_deg=0.0)
     assert out.collapses == 0 and np.all(out.new_of_old >= 0)
-    assert len(needles(out.nodes_mm, out.tets, 0.5, 0.0)) == out.needles_before
+    assert len(needle_elements(out.nodes_mm, out.tets, 0.5, 0.0)) == out.needles_before

@@ -59,7 +59,7 @@ def test_standard_anatomy_sizes_labels_and_quality(resolution, lo, hi, tets, sha
     assert q.n_inverted == 0
     assert q.share_sj_below_threshold <= share
     # an explicit solver's step: no element below 0.5 mm altitude or 5 deg (the build's edge collapse)
-    from iavca.mesh.collapse import needles as needle_elements
+    from iavca.mesh.metrics import needle_elements
 
     assert len(needle_elements(model.nodes_mm, model.tets, 0.5, np.radians(5.0))) <= needles
     assert q.min_dihedral_deg >= 5.0 and q.min_altitude_mm >= (0.5 if needles == 0 else 0.35)
@@ -288,3 +288,41 @@ def test_a_resolution_naming_an_unknown_labelled_tissue_is_refused():
         InputError, match="field coarse.labels_only: expected tissue names of tissues.toml, got 'Spinal_chord'"
     ):
         resolutions(table)
+
+
+def test_needle_elements_are_lifted_within_the_surface_bounds(small_std):
+    """A needle made in the small standard mesh (a free muscle node pushed to 0.05 mm from its
+    element's opposite face) is lifted back above the bound; inner bone and joint nodes stay,
+    no node moves farther than its bound, nothing inverts."""
+    from iavca.avatars.individual import NEEDLE_ALTITUDE_MM, NEEDLE_SKIN_MOVE_MM, _lift_needles
+    from iavca.mesh.metrics import altitudes, needle_elements
+    from iavca.mesh.smoothing import interface_nodes
+    from iavca.mesh.topology import OPPOSITE_FACES
+
+    model = small_std.model()
+    bone_tet = np.isin(model.labels, small_std.bone_labels)
+    bone_node = np.zeros(model.n_nodes, bool)
+    bone_node[model.tets[bone_tet].ravel()] = True
+    free = ~interface_nodes(model) & ~bone_node
+    muscle = model.label_ids[[model.label_names[int(k)] == "Muscle" for k in model.label_ids]][0]
+    e = int(np.flatnonzero((model.labels == muscle) & free[model.tets].all(axis=1))[0])
+    node = int(model.tets[e, 0])
+    a, b, c = model.nodes_mm[model.tets[e, OPPOSITE_FACES[0]]]
+    normal = np.cross(b - a, c - a)
+    normal /= np.linalg.norm(normal)
+    nodes = model.nodes_mm.copy()
+    height = float(np.dot(nodes[node] - a, normal))
+    nodes[node] -= (height - np.sign(height) * 0.05) * normal  # 0.05 mm above the opposite face
+    squashed = model.with_nodes(nodes)
+    before = needle_elements(nodes, model.tets, NEEDLE_ALTITUDE_MM, np.radians(5.0))
+    assert e in before
+    lifted = _lift_needles(squashed, small_std, bone_node, ~bone_tet)
+    after = needle_elements(lifted, model.tets, NEEDLE_ALTITUDE_MM, np.radians(5.0))
+    assert e not in after and len(after) < len(before)
+    assert altitudes(lifted, model.tets[[e]])[0] >= NEEDLE_ALTITUDE_MM
+    assert np.all(signed_volumes(lifted, model.tets) > 0)
+    moved = np.linalg.norm(lifted - nodes, axis=1)
+    inner_bone = bone_node.copy()
+    inner_bone[model.tets[~bone_tet].ravel()] = False
+    assert moved[inner_bone].max() == 0.0 and moved[small_std.joint_nodes].max() == 0.0
+    assert moved[model.on_boundary].max() <= NEEDLE_SKIN_MOVE_MM + 1e-9

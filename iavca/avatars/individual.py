@@ -35,6 +35,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..mesh.cascade import Positions, Stage, run_cascade
+from ..mesh.metrics import needle_elements
 from ..mesh.model import FEModel, connected_pieces
 from ..mesh.quality import assess, scaled_jacobians
 from ..mesh.rbf import ThinPlateSpline
@@ -51,6 +52,16 @@ UNTANGLED_SJ = 1e-3
 #: around what is still inverted, and how far a node may move, in mean edge lengths.
 UNTANGLE_RINGS = 3
 UNTANGLE_BOUND_EDGES = 2.0
+
+#: The needle elements an explicit solver's time step suffers from (below either bound, as the
+#: standard anatomy's build removes them: ``resolutions.toml``), lifted after the repair towards
+#: scaled Jacobian NEEDLE_TARGET_SJ; bone-surface and skin nodes move at most this far for it
+#: (a bone keeps its shape and the skin its place to within a millimetre).
+NEEDLE_ALTITUDE_MM = 0.5
+NEEDLE_DIHEDRAL_DEG = 5.0
+NEEDLE_TARGET_SJ = 0.3
+NEEDLE_BONE_MOVE_MM = 1.0
+NEEDLE_SKIN_MOVE_MM = 0.5
 
 #: A joint centre this close to a bone's nodes pins the bone's affine map (the knee centre
 #: pins femur and tibia, the hip centre the femur).
@@ -106,6 +117,43 @@ def _untangling_stages(
         Stage("patches reset", patches, below),
         Stage("simultaneous untangler", solver, below),
     ]
+
+
+def _lift_needles(model: FEModel, std: StandardAnatomy, bone_node: np.ndarray, soft_tet: np.ndarray) -> np.ndarray:
+    """(N, 3) ``model``'s nodes with its needle elements (below ``NEEDLE_ALTITUDE_MM`` or
+    ``NEEDLE_DIHEDRAL_DEG``: where two bones mapped apart squeeze the tissue between them, or
+    the repair left an element just past flat) lifted by the simultaneous untangler towards the
+    standard shapes (which have none), seeded by them and solved to scaled Jacobian
+    ``NEEDLE_TARGET_SJ``: their free nodes within two element rings move, bone-surface nodes
+    by at most ``NEEDLE_BONE_MOVE_MM``, skin nodes by at most ``NEEDLE_SKIN_MOVE_MM`` (off the
+    target skin by that much at most), inner bone and joint nodes never. Kept only when it
+    leaves fewer needles and nothing inverted."""
+    bound_rad = np.radians(NEEDLE_DIHEDRAL_DEG)
+    needles = needle_elements(model.nodes_mm, model.tets, NEEDLE_ALTITUDE_MM, bound_rad)
+    if not needles.size:
+        return model.nodes_mm
+    soft_node = np.zeros(model.n_nodes, bool)
+    soft_node[model.tets[soft_tet].ravel()] = True
+    fixed = bone_node & ~soft_node
+    fixed[std.joint_nodes] = True
+    bound = mean_edge_lengths(model)
+    bound[bone_node & soft_node] = NEEDLE_BONE_MOVE_MM
+    bound[model.on_boundary] = np.minimum(bound[model.on_boundary], NEEDLE_SKIN_MOVE_MM)
+    seed = np.zeros(model.n_elements, bool)
+    seed[needles] = True
+    done = untangle_region(
+        model,
+        np.asarray(std.nodes_mm),
+        fixed,
+        bound,
+        rings=2,
+        threshold=np.where(seed, 1.0, UNTANGLED_SJ),
+        target=np.where(seed, NEEDLE_TARGET_SJ, UNTANGLED_SJ),
+    )
+    left = needle_elements(done.nodes_mm, model.tets, NEEDLE_ALTITUDE_MM, bound_rad)
+    inverted = int(np.sum(scaled_jacobians(done.nodes_mm, model.tets) <= 0.0))
+    log.info("needle elements (altitude, dihedral): %d -> %d, %d inverted", needles.size, left.size, inverted)
+    return done.nodes_mm if left.size < needles.size and inverted == 0 else model.nodes_mm
 
 
 @dataclass(frozen=True)
@@ -307,7 +355,7 @@ def individualize(
     slide[moving_bone] = BONE_SLIDE_EDGES * edges[moving_bone]
     slide[skin_nodes] = np.minimum(slide[skin_nodes], SKIN_SLIDE_EDGES * edges[skin_nodes])
     repaired = improve_quality(model, fixed, sweeps=quality_sweeps, normals=normals, n_random=8, max_move_mm=slide)
-    model = model.with_nodes(repaired.nodes_mm)
+    model = model.with_nodes(_lift_needles(model.with_nodes(repaired.nodes_mm), std, bone_node, soft_tet))
     q = assess(model)
     report = IndividualReport(
         n_centres,

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .metrics import altitudes, min_max_dihedral, scaled_jacobians, signed_volumes
+from .metrics import altitudes, min_max_dihedral, needle_elements, scaled_jacobians, signed_volumes
 from .topology import OPPOSITE_FACES, readonly
 
 log = logging.getLogger(__name__)
@@ -43,12 +43,6 @@ class Collapsed:
     collapses: int
     needles_before: int
     needles_after: int
-
-
-def needles(nodes_mm: np.ndarray, tets: np.ndarray, min_altitude_mm: float, min_dihedral_rad: float) -> np.ndarray:
-    """(K,) indices of the elements below either bound."""
-    small_angle = min_max_dihedral(nodes_mm, tets)[0] < min_dihedral_rad
-    return np.flatnonzero((altitudes(nodes_mm, tets) < min_altitude_mm) | small_angle)
 
 
 def _worst(nodes_mm: np.ndarray, tets: np.ndarray) -> tuple[float, float, float, bool]:
@@ -93,11 +87,11 @@ def collapse_needles(
     tets = np.array(tets, np.int64)
     alive = np.ones(len(tets), bool)
     min_dihedral = np.radians(min_dihedral_deg)
-    before = needles(nodes_mm, tets, min_altitude_mm, min_dihedral)
+    before = needle_elements(nodes_mm, tets, min_altitude_mm, min_dihedral)
     collapses = 0
     for _ in range(rounds):
         live = np.flatnonzero(alive)
-        bad = live[needles(nodes_mm, tets[live], min_altitude_mm, min_dihedral)]
+        bad = live[needle_elements(nodes_mm, tets[live], min_altitude_mm, min_dihedral)]
         if not bad.size:
             break
         # node -> live elements, rebuilt each round (collapses within a round update it)
@@ -127,7 +121,7 @@ def collapse_needles(
     new_of_old = np.full(len(nodes_mm), -1, np.int64)
     new_of_old[used] = np.arange(int(used.sum()))
     out_nodes, out_tets = nodes_mm[used], new_of_old[tets]
-    after = needles(out_nodes, out_tets, min_altitude_mm, min_dihedral)
+    after = needle_elements(out_nodes, out_tets, min_altitude_mm, min_dihedral)
     log.info(
         "edge collapse: %d collapses, elements below %.2f mm or %.1f deg: %d -> %d",
         collapses,

@@ -189,3 +189,10 @@ def altitudes(nodes: np.ndarray, tets: np.ndarray, which: np.ndarray | None = No
     out = np.empty(which.size)
     min_altitudes(nodes, tets, which, OPPOSITE_FACES, out)
     return out
+
+
+def needle_elements(nodes: np.ndarray, tets: np.ndarray, min_altitude: float, min_dihedral_rad: float) -> np.ndarray:
+    """(K,) indices of the elements whose smallest altitude (units of ``nodes``) or smallest
+    dihedral angle (radians) is below the bound: what limits an explicit solver's time step."""
+    small_angle = min_max_dihedral(nodes, tets)[0] < min_dihedral_rad
+    return np.flatnonzero((altitudes(nodes, tets) < min_altitude) | small_angle)
