@@ -395,3 +395,57 @@ def test_a_pose_by_coordinate_values_and_the_coordinate_list(tmp_path, capsys):
     assert "--set" in capsys.readouterr().err and not (tmp_path / "bad").exists()
     assert main([*argv, "--set", "knee_angel_r=-90", "-o", str(tmp_path / "bad")]) == 1
     assert "knee_angle_r" in capsys.readouterr().err  # the close-name suggestion
+
+
+def test_the_scaled_skeleton_carries_the_avatars_bones_and_replays_the_motion(tmp_path, capfd):
+    """skeleton.osim comes with Geometry/<body>.stl, the avatar's bone surfaces in each body's
+    frame: OpenSim loads every one of them (no missing-geometry warning), the femur's surface
+    reaches round the hip centre (the femur body's origin), and the applied .mot replays."""
+    import pyvista as pv
+
+    from iavca.skeleton.bindings import opensim as osim
+    from iavca.skeleton.model import Skeleton, resolve_motion
+    from iavca.skeleton.motion import read_motion
+
+    out = tmp_path / "out"
+    argv = ["repose", "preset:female_small", "--resolution", "small", "--no-png", "--no-improve"]
+    assert main([*argv, "--motion", str(named_poses()["walking"]), "--stride", "9", "-o", str(out)]) == 0
+    files = sorted(p.stem for p in (out / "Geometry").glob("*.stl"))
+    assert {"pelvis", "femur_r", "tibia_l", "humerus_r", "thorax", "head"} <= set(files)
+    capfd.readouterr()
+    model = osim.Model(str(out / "skeleton.osim"))
+    state = model.initSystem()
+    decorations = osim.ArrayDecorativeGeometry()
+    model.generateDecorations(True, model.getDisplayHints(), state, decorations)
+    printed = capfd.readouterr()
+    assert "couldn't" not in (printed.out + printed.err).lower()
+    assert decorations.size() >= len(files)  # a mesh that fails to load adds no decoration
+    for name in files:
+        body = model.getBodySet().get(name)
+        assert body.getPropertyByName("attached_geometry").size() == 1
+    femur = np.asarray(pv.read(out / "Geometry" / "femur_r.stl").points)  # metres, femur_r's frame
+    assert np.linalg.norm(femur, axis=1).min() < 0.03  # the head around the hip centre
+    assert 0.25 < np.ptp(femur[:, 1]) < 0.5  # as long as a femur
+    skeleton = Skeleton(out / "skeleton.osim")
+    frames = resolve_motion(skeleton, read_motion(out / "walking.mot"))
+    assert len(frames) >= 2 and all(
+        np.isfinite(skeleton.forward_kinematics(f.values).translations_m).all() for f in frames
+    )
+
+
+def test_clamping_is_reported_per_coordinate_with_frames_and_largest_excess(tmp_path):
+    import json
+
+    from iavca.skeleton.model import Skeleton
+    from iavca.skeleton.motion import write_motion
+
+    info = Skeleton().info("hip_flexion_r")
+    high_deg = info.from_si(info.range[1])
+    values = np.array([[high_deg - 10.0], [high_deg + 5.0], [high_deg + 12.5]])  # two frames beyond
+    motion = write_motion(tmp_path / "beyond.mot", [0.0, 0.1, 0.2], ["hip_flexion_r"], values, in_degrees=True)
+    out = tmp_path / "out"
+    argv = ["repose", "preset:female_small", "--resolution", "small", "--no-png", "--motion", str(motion)]
+    assert main([*argv, "-o", str(out)]) == 0
+    clamped = json.loads((out / "quality.json").read_text())["clamped"]
+    assert clamped == {"beyond": {"hip_flexion_r": {"frames": 2, "largest_excess": pytest.approx(12.5)}}}
+    assert main([*argv, "--strict-ranges", "-o", str(tmp_path / "strict")]) == 1  # refused instead

@@ -278,6 +278,21 @@ def prepare(
         )
     skeleton = Skeleton(osim, check=given)  # the one iavca scaled needs no check
     resolved, rest_poses = skeleton.pose(rest_deg, degrees=True)
+    if not given:  # the avatar's bones as the scaled skeleton's geometry (a user's model is left alone)
+        from ..skeleton.geometry import attach_bone_geometry
+        from ..skeleton.posemap import FrameMap
+
+        seg = parts.segmentation
+        attach_bone_geometry(
+            osim,
+            model.nodes_mm,
+            model.tets,
+            seg.node_segment,
+            seg.node_is_bone,
+            seg.segments,
+            rest_poses,
+            FrameMap.default(),
+        )
     mapper = PoseMapper(rest_poses, skeleton.joint_child)
     start = time.perf_counter()
     fitted = create_deformer(deformer).fit(model, parts.segmentation, None)
