@@ -137,9 +137,13 @@ def _repose(args: argparse.Namespace, out: Path, start: float) -> int:
     workers = args.workers
     model = load_avatar(args.avatar, args.resolution)
     rep = prepare(model, out, deformer=args.deformer, osim=args.osim)
-    records, rows, failed = [], [], []
+    from ..skeleton.model import clamping
+
+    records, rows, failed, clamped = [], [], [], {}
     for name, times, resolved, is_motion in _frames(rep.skeleton, args):
         _applied_mot(out / f"{name}.mot", rep.skeleton, times, resolved)
+        if summary := clamping(resolved):
+            clamped[name] = {n: dataclasses.asdict(c) for n, c in summary.items()}
         results = []  # frame results without their node positions (a motion streams those to its XDMF)
         # refreshed by hand: no display thread runs while the frames' worker processes fork
         with Progress(disable=args.quiet or len(resolved) == 1, transient=True, auto_refresh=False) as bar:
@@ -193,7 +197,9 @@ def _repose(args: argparse.Namespace, out: Path, start: float) -> int:
                 render_avatar(posed, out / f"{name}.png", title=name, overwrite=True)
     write_text_atomic(
         out / "quality.json",
-        json.dumps({"avatar": args.avatar, "deformer": args.deformer, "records": records}, indent=1),
+        json.dumps(
+            {"avatar": args.avatar, "deformer": args.deformer, "clamped": clamped, "records": records}, indent=1
+        ),
         overwrite=True,
     )
     if not args.quiet:

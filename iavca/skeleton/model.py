@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -321,17 +321,35 @@ def resolve_motion(skeleton: Skeleton, motion, *, strict: bool = False) -> list[
         )
     columns = [motion.columns.index(c) for c in known if not skeleton.coordinates[c].dependent]
     frames = []
-    clamped_any: dict[str, int] = {}
     for k in range(motion.n_frames):
         row = {motion.columns[c]: float(motion.values[k, c]) for c in columns}
-        r = skeleton.resolve(row, degrees=motion.in_degrees, strict=strict, warn=False)  # one summary below
-        for c in r.clamped:
-            clamped_any[c.name] = clamped_any.get(c.name, 0) + 1
-        frames.append(r)
-    if clamped_any:
+        frames.append(skeleton.resolve(row, degrees=motion.in_degrees, strict=strict, warn=False))  # one summary below
+    summary = clamping(frames)
+    if summary:
         log.warning(
             "%s: clamped to the range of motion in some frames: %s",
             motion.source,
-            ", ".join(f"{n} ({count} frames)" for n, count in clamped_any.items()),
+            ", ".join(f"{n} ({c.frames} frames, up to {c.largest_excess:g} beyond)" for n, c in summary.items()),
         )
     return frames
+
+
+@dataclass(frozen=True)
+class ClampedCoordinate:
+    """How a coordinate was clamped over a motion's frames: in how many, and by how much at most
+    (in the values' units: degrees for rotations given in degrees, else radians or metres)."""
+
+    frames: int
+    largest_excess: float
+
+
+def clamping(frames: Sequence[Resolved]) -> dict[str, ClampedCoordinate]:
+    """Coordinate name -> :class:`ClampedCoordinate`, for the coordinates clamped in any of
+    ``frames`` (:meth:`Skeleton.resolve` results)."""
+    counts: dict[str, int] = {}
+    excess: dict[str, float] = {}
+    for r in frames:
+        for c in r.clamped:
+            counts[c.name] = counts.get(c.name, 0) + 1
+            excess[c.name] = max(excess.get(c.name, 0.0), abs(c.requested - c.applied))
+    return {n: ClampedCoordinate(counts[n], excess[n]) for n in counts}
