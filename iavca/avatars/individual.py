@@ -60,8 +60,10 @@ UNTANGLE_BOUND_EDGES = 2.0
 NEEDLE_ALTITUDE_MM = 0.5
 NEEDLE_DIHEDRAL_DEG = 5.0
 NEEDLE_TARGET_SJ = 0.3
-NEEDLE_BONE_MOVE_MM = 1.0
-NEEDLE_SKIN_MOVE_MM = 0.5
+NEEDLE_BONE_MOVE_MM = 2.0
+NEEDLE_SKIN_MOVE_MM = 1.0
+#: rounds of the lift, each seeded by what the last one left
+NEEDLE_ROUNDS = 3
 
 #: A joint centre this close to a bone's nodes pins the bone's affine map (the knee centre
 #: pins femur and tibia, the hip centre the femur).
@@ -126,8 +128,8 @@ def _lift_needles(model: FEModel, std: StandardAnatomy, bone_node: np.ndarray, s
     standard shapes (which have none), seeded by them and solved to scaled Jacobian
     ``NEEDLE_TARGET_SJ``: their free nodes within two element rings move, bone-surface nodes
     by at most ``NEEDLE_BONE_MOVE_MM``, skin nodes by at most ``NEEDLE_SKIN_MOVE_MM`` (off the
-    target skin by that much at most), inner bone and joint nodes never. Kept only when it
-    leaves fewer needles and nothing inverted."""
+    target skin by that much at most), inner bone and joint nodes never; up to
+    ``NEEDLE_ROUNDS`` rounds, each kept only when it leaves fewer needles and nothing inverted."""
     bound_rad = np.radians(NEEDLE_DIHEDRAL_DEG)
     needles = needle_elements(model.nodes_mm, model.tets, NEEDLE_ALTITUDE_MM, bound_rad)
     if not needles.size:
@@ -139,21 +141,28 @@ def _lift_needles(model: FEModel, std: StandardAnatomy, bone_node: np.ndarray, s
     bound = mean_edge_lengths(model)
     bound[bone_node & soft_node] = NEEDLE_BONE_MOVE_MM
     bound[model.on_boundary] = np.minimum(bound[model.on_boundary], NEEDLE_SKIN_MOVE_MM)
-    seed = np.zeros(model.n_elements, bool)
-    seed[needles] = True
-    done = untangle_region(
-        model,
-        np.asarray(std.nodes_mm),
-        fixed,
-        bound,
-        rings=2,
-        threshold=np.where(seed, 1.0, UNTANGLED_SJ),
-        target=np.where(seed, NEEDLE_TARGET_SJ, UNTANGLED_SJ),
-    )
-    left = needle_elements(done.nodes_mm, model.tets, NEEDLE_ALTITUDE_MM, bound_rad)
-    inverted = int(np.sum(scaled_jacobians(done.nodes_mm, model.tets) <= 0.0))
-    log.info("needle elements (altitude, dihedral): %d -> %d, %d inverted", needles.size, left.size, inverted)
-    return done.nodes_mm if left.size < needles.size and inverted == 0 else model.nodes_mm
+    nodes, left = model.nodes_mm, needles
+    for _ in range(NEEDLE_ROUNDS):  # each round seeded afresh, every bound from where the first started
+        seed = np.zeros(model.n_elements, bool)
+        seed[left] = True
+        done = untangle_region(
+            model.with_nodes(nodes),
+            np.asarray(std.nodes_mm),
+            fixed,
+            bound,
+            rings=2,
+            threshold=np.where(seed, 1.0, UNTANGLED_SJ),
+            target=np.where(seed, NEEDLE_TARGET_SJ, UNTANGLED_SJ),
+            origin_mm=model.nodes_mm,
+        )
+        after = needle_elements(done.nodes_mm, model.tets, NEEDLE_ALTITUDE_MM, bound_rad)
+        if after.size >= left.size or np.any(scaled_jacobians(done.nodes_mm, model.tets) <= 0.0):
+            break
+        nodes, left = done.nodes_mm, after
+        if not left.size:
+            break
+    log.info("needle elements (altitude, dihedral): %d -> %d", needles.size, left.size)
+    return nodes
 
 
 @dataclass(frozen=True)
