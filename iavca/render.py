@@ -49,19 +49,13 @@ def _legend(pv, plotter, entries: list[list]) -> None:
     """A legend in the lower left: a square of each entry's colour and its name in black
     (VTK colours an entry's text like its symbol, which leaves light colours unreadable on
     white; the squares are icons instead, the text colour black)."""
-    from vtkmodules.vtkCommonDataModel import vtkImageData
-
     legend = plotter.add_legend(
         entries, bcolor="white", border=False, size=(0.42, min(0.9, 0.028 * len(entries))), loc="lower left", face=None
     )
     for i, (_, colour) in enumerate(entries):
-        rgb = (np.asarray(pv.Color(colour).int_rgb, np.uint8)).reshape(1, 1, 3)
-        image = pv.ImageData(dimensions=(8, 8, 1))
-        image.point_data["rgb"] = np.repeat(rgb.reshape(1, 3), 64, axis=0)
-        icon = vtkImageData()
-        icon.DeepCopy(image)
-        icon.GetPointData().SetScalars(icon.GetPointData().GetArray("rgb"))
-        legend.SetEntryIcon(i, icon)
+        icon = pv.ImageData(dimensions=(8, 8, 1))
+        icon.point_data["rgb"] = np.tile(np.asarray(pv.Color(colour).int_rgb, np.uint8), (64, 1))
+        legend.SetEntryIcon(i, icon)  # the colour square (its active scalars, set above)
         legend.SetEntryColor(i, 0.0, 0.0, 0.0)
 
 

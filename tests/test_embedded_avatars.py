@@ -316,7 +316,9 @@ def test_needle_elements_are_lifted_within_the_surface_bounds(small_std):
     squashed = model.with_nodes(nodes)
     before = needle_elements(nodes, model.tets, NEEDLE_ALTITUDE_MM, np.radians(5.0))
     assert e in before
-    lifted = _lift_needles(squashed, small_std, bone_node, ~bone_tet)
+    soft_node = np.zeros(model.n_nodes, bool)
+    soft_node[model.tets[~bone_tet].ravel()] = True
+    lifted = _lift_needles(squashed, small_std, bone_node, bone_node & soft_node)
     after = needle_elements(lifted, model.tets, NEEDLE_ALTITUDE_MM, np.radians(5.0))
     assert e not in after and len(after) < len(before)
     assert altitudes(lifted, model.tets[[e]])[0] >= NEEDLE_ALTITUDE_MM

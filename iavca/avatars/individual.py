@@ -121,25 +121,26 @@ def _untangling_stages(
     ]
 
 
-def _lift_needles(model: FEModel, std: StandardAnatomy, bone_node: np.ndarray, soft_tet: np.ndarray) -> np.ndarray:
+def _lift_needles(
+    model: FEModel, std: StandardAnatomy, bone_node: np.ndarray, on_bone_surface: np.ndarray
+) -> np.ndarray:
     """(N, 3) ``model``'s nodes with its needle elements (below ``NEEDLE_ALTITUDE_MM`` or
     ``NEEDLE_DIHEDRAL_DEG``: where two bones mapped apart squeeze the tissue between them, or
     the repair left an element just past flat) lifted by the simultaneous untangler towards the
     standard shapes (which have none), seeded by them and solved to scaled Jacobian
     ``NEEDLE_TARGET_SJ``: their free nodes within two element rings move, bone-surface nodes
-    by at most ``NEEDLE_BONE_MOVE_MM``, skin nodes by at most ``NEEDLE_SKIN_MOVE_MM`` (off the
+    (``on_bone_surface`` (N,) bool; ``bone_node`` (N,) bool: every bone node) by at most
+    ``NEEDLE_BONE_MOVE_MM``, skin nodes by at most ``NEEDLE_SKIN_MOVE_MM`` (off the
     target skin by that much at most), inner bone and joint nodes never; up to
     ``NEEDLE_ROUNDS`` rounds, each kept only when it leaves fewer needles and nothing inverted."""
     bound_rad = np.radians(NEEDLE_DIHEDRAL_DEG)
     needles = needle_elements(model.nodes_mm, model.tets, NEEDLE_ALTITUDE_MM, bound_rad)
     if not needles.size:
         return model.nodes_mm
-    soft_node = np.zeros(model.n_nodes, bool)
-    soft_node[model.tets[soft_tet].ravel()] = True
-    fixed = bone_node & ~soft_node
+    fixed = bone_node & ~on_bone_surface  # inner bone
     fixed[std.joint_nodes] = True
     bound = mean_edge_lengths(model)
-    bound[bone_node & soft_node] = NEEDLE_BONE_MOVE_MM
+    bound[on_bone_surface] = NEEDLE_BONE_MOVE_MM
     bound[model.on_boundary] = np.minimum(bound[model.on_boundary], NEEDLE_SKIN_MOVE_MM)
     nodes, left = model.nodes_mm, needles
     for _ in range(NEEDLE_ROUNDS):  # each round seeded afresh, every bound from where the first started
@@ -321,8 +322,10 @@ def individualize(
 
     # pass 2: the soft tissue follows a spline from the skin, the bone surfaces and the joints
     # (the report's hybrid: soft tissue morphed from skin and bone nodes)
-    soft_tet = ~np.isin(labels, std.bone_labels)
-    bone_surface = np.flatnonzero(bone_node & np.isin(np.arange(len(src)), tets[soft_tet]))
+    soft_node = np.zeros(len(src), bool)
+    soft_node[tets[~np.isin(labels, std.bone_labels)].ravel()] = True
+    on_bone_surface = bone_node & soft_node  # (N,) bone nodes shared with soft tissue
+    bone_surface = np.flatnonzero(on_bone_surface)
     controls = np.unique(
         np.concatenate(
             [
@@ -364,7 +367,7 @@ def individualize(
     slide[moving_bone] = BONE_SLIDE_EDGES * edges[moving_bone]
     slide[skin_nodes] = np.minimum(slide[skin_nodes], SKIN_SLIDE_EDGES * edges[skin_nodes])
     repaired = improve_quality(model, fixed, sweeps=quality_sweeps, normals=normals, n_random=8, max_move_mm=slide)
-    model = model.with_nodes(_lift_needles(model.with_nodes(repaired.nodes_mm), std, bone_node, soft_tet))
+    model = model.with_nodes(_lift_needles(model.with_nodes(repaired.nodes_mm), std, bone_node, on_bone_surface))
     q = assess(model)
     report = IndividualReport(
         n_centres,

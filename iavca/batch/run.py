@@ -256,6 +256,15 @@ def _figure(row: dict, field: str) -> float:
         return math.nan
 
 
+def _bars(ax, values: list[float], colours, labels: list[str]) -> None:
+    """Horizontal bars of ``values`` (one per case, NaN drawn as none) in ``colours``, each
+    labelled at its end."""
+    ax.barh(range(len(values)), [0.0 if math.isnan(v) else v for v in values], color=colours)
+    for k, (v, label) in enumerate(zip(values, labels)):
+        ax.text(0.0 if math.isnan(v) else v, k, label, va="center", fontsize=6)
+    ax.tick_params(axis="x", labelsize=7)
+
+
 def _summary_png(out: Path, rows: list[dict]) -> None:
     """``summary.png``: one panel per quality target (:mod:`iavca.repositioning.targets`) and
     one for the seconds, a bar per case: its worst figure over its frames, red where it
@@ -277,24 +286,18 @@ def _summary_png(out: Path, rows: list[dict]) -> None:
             "#bbbbbb" if r.get("error") or math.isnan(v) else ("#4f81bd" if t.met(v / t.unit_scale) else "#c0504d")
             for r, v in zip(rows, values)
         ]
-        ax.barh(y, [0.0 if math.isnan(v) else v for v in values], color=colours)
+        _bars(ax, values, colours, [" n/a" if math.isnan(v) else f" {v:.4g}" for v in values])
         for bound in (t.low, t.high, -t.high if t.symmetric else None):
             if bound is not None:
                 ax.axvline(bound * t.unit_scale, color="black", linestyle="--", linewidth=0.8)
         if not t.symmetric:
             ax.set_xlim(left=0.0, right=max([1.0, *(1.15 * v for v in values if not math.isnan(v))]))
-        for k, v in zip(y, values):
-            ax.text(0.0 if math.isnan(v) else v, k, " n/a" if math.isnan(v) else f" {v:.4g}", va="center", fontsize=6)
         ax.set_title(f"{t.title}\ntarget {t.label}", fontsize=8)
-        ax.tick_params(axis="x", labelsize=7)
         ax.set_xlabel(t.unit or "count", fontsize=7)
     seconds = [_figure(r, "seconds") for r in rows]
-    axes[-1].barh(y, [0.0 if math.isnan(v) else v for v in seconds], color="#9bbb59")
-    for k, v in zip(y, seconds):
-        axes[-1].text(0.0 if math.isnan(v) else v, k, "" if math.isnan(v) else f" {v:.0f}", va="center", fontsize=6)
+    _bars(axes[-1], seconds, "#9bbb59", ["" if math.isnan(v) else f" {v:.0f}" for v in seconds])
     axes[-1].set_title("time per case", fontsize=8)
     axes[-1].set_xlabel("s", fontsize=7)
-    axes[-1].tick_params(axis="x", labelsize=7)
     axes[0].set_yticks(list(y), cases, fontsize=7)
     axes[0].invert_yaxis()
     fig.suptitle("worst figure of each case; red: misses the target, grey: failed or not recorded", fontsize=9)
@@ -380,8 +383,8 @@ def run_batch(
     progress: bool = True,
     client=None,
 ) -> tuple[list[dict], int]:
-    """Run a plan; returns (summary rows, number of failed cases). The new cluster's logs go
-    to ``OUTDIR/dask.log``."""
+    """Run a plan; returns (summary rows, number of failed cases). Unless ``client`` is given,
+    dask's log in this process goes to ``OUTDIR/dask.log`` while the batch runs."""
     cases = read_plan(plan)
     out = Path(out)
     (out / "cases").mkdir(parents=True, exist_ok=True)

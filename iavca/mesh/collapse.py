@@ -7,9 +7,10 @@ two structures nearly touch) loses one of its short edges: the edge's node ``b``
 into its other node ``a``, the elements around the edge vanish and the others around ``b``
 take ``a`` instead. A collapse is kept only when
 
-* ``b`` is not fixed, lies on no interface or boundary that ``a`` is not on (the set of
-  labels around ``b`` is within ``a``'s, and ``b`` on the boundary only if ``a`` is), so that
-  every surface keeps its place up to the short edge's length;
+* ``b`` is not fixed and the edge lies on every interface and boundary ``b`` lies on (the
+  edge's elements carry all the labels around ``b``, which ``a`` has too; if ``b`` is on the
+  boundary, a face of the edge's elements is), so that every surface keeps its place up to
+  the short edge's length;
 * no element around it inverts, the smallest altitude around ``a`` afterwards is larger than
   around the edge before, and the smallest dihedral and scaled Jacobian are no worse than
   before or than the bounds;
@@ -25,11 +26,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from .metrics import altitudes, min_max_dihedral, needle_elements, scaled_jacobians, signed_volumes
-from .topology import OPPOSITE_FACES, readonly
+from .quality import SJ_THRESHOLD
+from .topology import OPPOSITE_FACES, TET_EDGES, readonly
 
 log = logging.getLogger(__name__)
-
-_EDGES = ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))
 
 
 @dataclass(frozen=True)
@@ -88,12 +88,11 @@ def collapse_needles(
     alive = np.ones(len(tets), bool)
     min_dihedral = np.radians(min_dihedral_deg)
     before = needle_elements(nodes_mm, tets, min_altitude_mm, min_dihedral)
-    collapses = 0
+    bad, collapses = before, 0
     for _ in range(rounds):
-        live = np.flatnonzero(alive)
-        bad = live[needle_elements(nodes_mm, tets[live], min_altitude_mm, min_dihedral)]
         if not bad.size:
             break
+        live = np.flatnonzero(alive)
         # node -> live elements, rebuilt each round (collapses within a round update it)
         ring: dict[int, set[int]] = {}
         for e in live:
@@ -103,18 +102,16 @@ def collapse_needles(
         for e in bad:
             if not alive[e]:
                 continue
-            p = nodes_mm[tets[e]]
-            lengths = [np.linalg.norm(p[i] - p[j]) for i, j in _EDGES]
-            for k in np.argsort(lengths):
-                i, j = _EDGES[k]
-                if _try_collapse(
-                    nodes_mm, tets, labels, alive, ring, fixed, on_boundary, tets[e, i], tets[e, j], min_dihedral
-                ):
+            ends = tets[e][TET_EDGES]  # (6, 2) the element's edges, shortest first
+            for a, b in ends[np.argsort(np.linalg.norm(nodes_mm[ends[:, 0]] - nodes_mm[ends[:, 1]], axis=1))]:
+                if _try_collapse(nodes_mm, tets, labels, alive, ring, fixed, on_boundary, a, b, min_dihedral):
                     done += 1
                     break
         collapses += done
         if not done:
             break
+        live = np.flatnonzero(alive)
+        bad = live[needle_elements(nodes_mm, tets[live], min_altitude_mm, min_dihedral)]
     tets, labels = tets[alive], np.asarray(labels)[alive]
     used = np.zeros(len(nodes_mm), bool)
     used[tets.ravel()] = True
@@ -154,8 +151,10 @@ def _on_skin_edge(tets, ring, shared: set[int], a: int, b: int) -> bool:
 
 def _better(before: tuple, after: tuple, min_dihedral: float) -> bool:
     """A collapse's region afterwards: a larger smallest altitude, and a smallest dihedral and
-    scaled Jacobian no worse than before or than the bounds (``min_dihedral``, SJ 0.2)."""
-    return after[0] > before[0] and after[1] >= min(before[1], min_dihedral) and after[2] >= min(before[2], 0.2)
+    scaled Jacobian no worse than before or than the bounds (``min_dihedral``, SJ_THRESHOLD)."""
+    return (
+        after[0] > before[0] and after[1] >= min(before[1], min_dihedral) and after[2] >= min(before[2], SJ_THRESHOLD)
+    )
 
 
 def _try_collapse(nodes_mm, tets, labels, alive, ring, fixed, on_boundary, u: int, v: int, min_dihedral: float) -> bool:

@@ -14,10 +14,12 @@ TET_FACES = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]], dtype=np.int6
 #: The same four faces in opposite-corner order: face k is the one opposite corner k (outward
 #: normals for a positive tet).
 OPPOSITE_FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]], dtype=np.int64)
-#: For each of the 6 edges (a, b) of a tet, the two corners off the edge (c, d); the
-#: dihedral angle at edge (a, b) is between the faces opposite c and opposite d.
+#: The 6 edges (a, b) of a tet, in the order every per-edge table and result uses.
+TET_EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]], dtype=np.int64)
+#: For each of the 6 edges (a, b) of a tet (:data:`TET_EDGES`), the two corners off the edge
+#: (c, d); the dihedral angle at edge (a, b) is between the faces opposite c and opposite d.
 EDGE_OPPOSITE_CORNERS = np.array([[2, 3], [1, 3], [1, 2], [0, 3], [0, 2], [0, 1]], dtype=np.int64)
-for _table in (TET_FACES, OPPOSITE_FACES, EDGE_OPPOSITE_CORNERS):
+for _table in (TET_FACES, OPPOSITE_FACES, TET_EDGES, EDGE_OPPOSITE_CORNERS):
     _table.flags.writeable = False
 
 
