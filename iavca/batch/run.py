@@ -55,6 +55,7 @@ QUALITY_FIELDS = (
     "skin_nodes_inside_body",
     "skin_repair_mm",
     "volume_bulge_mm",
+    "fidelity_deg",
 )
 #: The columns of ``summary.csv``.
 SUMMARY_FIELDS = ("case", "avatar", "what", "deformer", "frames", *QUALITY_FIELDS, "seconds", "error")
@@ -74,6 +75,7 @@ def worst_quality(frames) -> dict:
         "skin_nodes_inside_body": max(inside, default=None),
         "skin_repair_mm": max(f.skin_repair_mm for f in frames),
         "volume_bulge_mm": max((f.bulge_mm for f in frames), key=abs),
+        "fidelity_deg": max((f.fidelity.worst_deg for f in frames if f.fidelity is not None), default=None),
     }
 
 

@@ -58,6 +58,7 @@ def summary_table(rows: list[dict]) -> str:
             str(r.get("skin_nodes_inside_body", "")),
             number(r, "skin_repair_mm", ".1f"),
             number(r, "volume_bulge_mm", "+.1f"),
+            number(r, "fidelity_deg", ".1e"),
             number(r, "seconds", ".1f"),
             (r.get("error") or "")[:60],
         ]

@@ -20,6 +20,8 @@ table columns:
   skin in body   skin nodes inside other tissue (the body overlapping itself; finished poses)
   skin fix mm    how far the gate moved a skin node beyond the volume restoration's bulge
   bulge mm       the volume restoration's largest skin offset (+ outwards)
+  follow deg     with --osim of a user's model: the largest angle between a bone's rotation
+                 relative to its parent and the model's (target <= 0.5; - when the template drives)
   s              seconds the pose took"""
 
 EXAMPLES = {

@@ -42,6 +42,7 @@ def _row(name: str, fr) -> list[str]:
         "-" if q.skin_nodes_inside_body is None else str(q.skin_nodes_inside_body),
         f"{fr.skin_repair_mm:.1f}",
         f"{fr.bulge_mm:+.1f}",
+        "-" if fr.fidelity is None else f"{fr.fidelity.worst_deg:.1e}",
         f"{fr.seconds:.2f}",
     ]
 
@@ -54,16 +55,24 @@ def _applied_mot(path: Path, skeleton, times, resolved) -> None:
     write_motion(path, times, names, values, in_degrees=True, name="iavca applied", overwrite=True)
 
 
-def _frames(skeleton, args):
-    """[(name, times, resolved frames, is a motion)] for the motion and the named poses."""
+def _frames(skeleton, args, *, user_model: bool = False):
+    """[(name, times, resolved frames, is a motion)] for the motion and the named poses (with a
+    user's model driving, ``--map`` named its body map: the motion is in its own coordinates)."""
     from ..repositioning.pipeline import motion_frames, pose_frames
 
+    if user_model and args.pose:
+        raise InputError(
+            "the named poses are the template's coordinate values, not those of the model given",
+            field="--pose",
+            expected="with --osim of another family: --motion or --set in that model's coordinates",
+            actual=", ".join(args.pose),
+        )
     out = []
     if args.motion:
         times, frames = motion_frames(
             skeleton,
             args.motion,
-            map_name=args.map,
+            map_name=None if user_model else args.map,
             start_s=args.start,
             end_s=args.end,
             stride=args.stride,
@@ -136,11 +145,12 @@ def _repose(args: argparse.Namespace, out: Path, start: float) -> int:
 
     workers = args.workers
     model = load_avatar(args.avatar, args.resolution)
-    rep = prepare(model, out, deformer=args.deformer, osim=args.osim)
+    body_map = args.map if args.osim is not None else None  # ignored for iavca's own skeleton
+    rep = prepare(model, out, deformer=args.deformer, osim=args.osim, body_map=body_map)
     from ..skeleton.model import clamping
 
     records, rows, failed, clamped = [], [], [], {}
-    for name, times, resolved, is_motion in _frames(rep.skeleton, args):
+    for name, times, resolved, is_motion in _frames(rep.skeleton, args, user_model=rep.user_model):
         _applied_mot(out / f"{name}.mot", rep.skeleton, times, resolved)
         if summary := clamping(resolved):
             clamped[name] = {n: dataclasses.asdict(c) for n, c in summary.items()}
@@ -181,6 +191,7 @@ def _repose(args: argparse.Namespace, out: Path, start: float) -> int:
                     "volume_bulge_mm": fr.bulge_mm,
                     "volume_regions": [dataclasses.asdict(z) for z in fr.volume_zones],
                     **fr.quality.to_dict(),
+                    **(fr.fidelity.to_dict() if fr.fidelity is not None else {}),
                 }
             )
             if fr.quality.n_inverted:
@@ -198,7 +209,14 @@ def _repose(args: argparse.Namespace, out: Path, start: float) -> int:
     write_text_atomic(
         out / "quality.json",
         json.dumps(
-            {"avatar": args.avatar, "deformer": args.deformer, "clamped": clamped, "records": records}, indent=1
+            {
+                "avatar": args.avatar,
+                "deformer": args.deformer,
+                "clamped": clamped,
+                **_driver_record(rep),
+                "records": records,
+            },
+            indent=1,
         ),
         overwrite=True,
     )
@@ -210,6 +228,32 @@ def _repose(args: argparse.Namespace, out: Path, start: float) -> int:
         if args.strict:
             return 2
     return 0
+
+
+def _driver_record(rep) -> dict:
+    """What drove the avatar, for quality.json: the template, or the user's model with its body
+    map and registration."""
+    if not rep.user_model:
+        return {"driver": {"model": str(rep.osim_path.name), "kind": "template"}}
+    d = rep.driver
+    reg = d.registration
+    return {
+        "driver": {
+            "kind": "user model",
+            "model": str(d.skeleton.path),
+            "body_map": d.body_map.name,
+            "body_map_file": str(d.body_map.source),
+            "held_segments": list(d.held),
+            "unmapped_bodies": dict(d.body_map.unmapped),
+            "registration": {
+                "scale": reg.scale,
+                "offset_mm": [float(v) for v in reg.offset_mm],
+                "axis_error_deg": dict(reg.axis_error_deg),
+                "joint_centre_distance_mm": dict(reg.centre_distance_mm),
+                "reference": {n: d.skeleton.info(n).from_si(v) for n, v in reg.reference_si.items()},
+            },
+        }
+    }
 
 
 def add_parser(sub) -> None:
@@ -229,7 +273,9 @@ def add_parser(sub) -> None:
         "the pose 'set'; the others at their defaults; iavca skeleton coordinates lists them)",
     )
     p.add_argument(
-        "--map", help="coordinate map of another model's motion (shipped name, e.g. rajagopal, or a TOML file)"
+        "--map",
+        help="coordinate map of another model's motion (shipped name, e.g. rajagopal, or a TOML file); with --osim "
+        "of another family, that model's body map (shipped: hamner, gait2392, rajagopal, pose2sim; default: detected)",
     )
     p.add_argument("--stride", type=int, default=1, help="every N-th frame of the motion")
     p.add_argument("--rate", type=float, help="resample the motion linearly at this rate (Hz) instead")
@@ -242,7 +288,12 @@ def add_parser(sub) -> None:
     )
     p.add_argument("--resolution", default="standard", help="for preset:NAME")
     p.add_argument("--overwrite", action="store_true", help="replace OUTDIR if it is not empty (the whole folder)")
-    p.add_argument("--osim", type=Path, help="use this skeleton instead of scaling the template")
+    p.add_argument(
+        "--osim",
+        type=Path,
+        help="an OpenSim model whose coordinates drive the avatar: a user's model of a known family (Hamner, "
+        "gait2392, Rajagopal, LaiUhlrich/OpenCap, Pose2Sim; registered to the avatar) or iavca's scaled skeleton",
+    )
     p.add_argument(
         "--workers",
         type=int,

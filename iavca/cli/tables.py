@@ -12,6 +12,7 @@ SHARED_COLUMNS = (
     "skin in body",
     "skin fix mm",
     "bulge mm",
+    "follow deg",
     "s",
 )
 #: ``iavca repose``: one row per pose or frame.

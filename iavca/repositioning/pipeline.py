@@ -32,6 +32,7 @@ from ..deform import Deformer
 from ..errors import InputError
 from ..mesh.model import FEModel
 from ..skeleton.posemap import PoseMapper
+from .fidelity import BoneFits, Fidelity, measure
 from .frame import Frame
 from .gate import Gate
 from .pose_quality import PoseAssessor, PoseQuality
@@ -39,6 +40,7 @@ from .settings import GateSettings
 from .volume import ZoneChange
 
 if TYPE_CHECKING:  # the OpenSim bindings load with the skeleton, at the first prepare()
+    from ..skeleton.drive import TemplateDriver, UserDriver
     from ..skeleton.model import Skeleton
 
 log = logging.getLogger(__name__)
@@ -68,6 +70,8 @@ class FrameResult:
     smoothed_nodes: int = 0
     #: what the volume restoration did per transition region (empty when it did not run)
     volume_zones: tuple[ZoneChange, ...] = ()
+    #: how closely the bones follow the user's OpenSim model (None when the template drives)
+    fidelity: Fidelity | None = None
 
     @property
     def bulge_mm(self) -> float:
@@ -87,14 +91,42 @@ class Repositioner:
     model: FEModel
     parts: Parts
     joints_mm: dict
-    skeleton: Skeleton  # scaled to the avatar
-    osim_path: Path
-    rest_values: dict
-    mapper: PoseMapper
+    skeleton: Skeleton  # whose coordinates a pose gives: the template scaled to the avatar, or the user's model
+    osim_path: Path  # the scaled template (or the iavca skeleton given)
+    rest_values: dict  # ``skeleton``'s coordinates (SI) at the avatar's rest posture
+    mapper: PoseMapper  # the template's, at the avatar's rest pose
     deformer: Deformer  # fitted to the avatar
     deformer_name: str
     assessor: PoseAssessor
     gate: Gate
+    driver: TemplateDriver | UserDriver  # coordinate values -> segment transforms
+    bone_fits: BoneFits | None = None  # for the fidelity of a user's model (None: the template drives)
+
+    def driven_by(self, osim: str | Path | Skeleton, body_map: str | Path | None = None) -> Repositioner:
+        """This avatar driven by a user's OpenSim model instead (a file or a loaded
+        :class:`Skeleton`; see :func:`prepare`'s ``osim``): everything fitted to the avatar is
+        shared, the model is registered to it."""
+        from ..skeleton.model import Skeleton
+
+        user = osim if isinstance(osim, Skeleton) else Skeleton(osim)
+        driver = _user_driver(user, body_map, self.mapper, self.driver_template, self.parts.segmentation.segments)
+        return replace(
+            self,
+            skeleton=user,
+            rest_values=dict(driver.registration.reference_si),
+            driver=driver,
+            bone_fits=self.bone_fits or BoneFits.fit(self.model.nodes_mm, self.parts.segmentation),
+        )
+
+    @property
+    def driver_template(self):
+        """The template skeleton scaled to the avatar (whatever drives it now)."""
+        return self.driver.template if self.user_model else self.driver.skeleton
+
+    @property
+    def user_model(self) -> bool:
+        """Whether a user's own OpenSim model (not the template) drives the avatar."""
+        return bool(self.driver.pairs)
 
     def pose(
         self,
@@ -120,8 +152,8 @@ class Repositioner:
         (:mod:`iavca.mesh.overlap`, ``quality.skin_nodes_inside_body``; None for other frames).
         """
         start = time.perf_counter()
-        posed = self.skeleton.forward_kinematics(values_si)
-        transforms = self.mapper.map(posed).transforms
+        driven = self.driver.drive(values_si)
+        transforms = driven.transforms
         deformed = self.deformer.deform(transforms)
         frame = Frame(deformed, self.assessor.shapes(deformed, transforms), transforms)
         inverted = int(np.sum(frame.scaled_jacobians <= 0.0))
@@ -143,8 +175,12 @@ class Repositioner:
         quality = self.assessor.assess(nodes, transforms, shapes=frame.shapes, overlap=improve)
         if quality.n_inverted:
             log.warning("%s: %d inverted elements remain after repair", name or "frame", quality.n_inverted)
+        fidelity = None
+        if self.bone_fits is not None:
+            centres = dict(zip(self.mapper.segments, self.mapper.rest_proximal_mm, strict=True))
+            fidelity = measure(self.bone_fits, self.driver, driven, nodes, centres)
         return FrameResult(
-            name, nodes, quality, inverted, time.perf_counter() - start, skin_moved, moves, smoothed, zones
+            name, nodes, quality, inverted, time.perf_counter() - start, skin_moved, moves, smoothed, zones, fidelity
         )
 
     def poses(
@@ -248,13 +284,25 @@ def prepare(
     deformer: str = DEFAULT_DEFORMER,
     mass_kg: float | None = None,
     osim: str | Path | None = None,
+    body_map: str | Path | None = None,
     joints_mm: dict | None = None,
     settings: GateSettings | None = None,
 ) -> Repositioner:
     """Fit everything to ``model``; the scaled skeleton is written into ``workdir``.
-    ``settings``: the quality gate's bounds (default :class:`GateSettings`)."""
+
+    :param osim: the OpenSim model whose coordinates drive the avatar: iavca's own skeleton
+        (already scaled to this avatar), or a user's model of a family with a body map
+        (:mod:`iavca.skeleton.bodymap`; registered to the avatar and driving it through
+        :class:`~iavca.skeleton.drive.UserDriver`). Default: the template scaled to the avatar.
+    :param body_map: for a user's model, its body map (shipped name or TOML file; default: the
+        shipped map that explains all of its bodies).
+    :param settings: the quality gate's bounds (default :class:`GateSettings`).
+    :raises BodyMapError: a user's model no shipped map explains (naming the bodies), or a map
+        that does not fit it.
+    """
     from ..anatomy.joint_centres import avatar_joints
     from ..plugins import create_deformer
+    from ..skeleton.drive import TemplateDriver
     from ..skeleton.model import Skeleton
     from ..skeleton.rest import estimate_rest_pose
     from ..skeleton.scale import scale_skeleton
@@ -268,15 +316,16 @@ def prepare(
     joints = joints_mm if joints_mm is not None else avatar_joints(model)[0]
     parts = parts_for(model, joints)
     rest_deg = estimate_rest_pose(joints)
-    given = osim is not None
-    if osim is None:
+    user = Skeleton(osim) if osim is not None else None  # a user's file: checked before OpenSim reads it
+    given = user is not None and _is_template_family(user)
+    if not given:
         osim = workdir / "skeleton.osim"
         mass = mass_kg if mass_kg is not None else avatar_mass_kg(model)
         result = scale_skeleton(joints, mass, osim, rest_pose_deg=rest_deg, overwrite=True)
         log.info(
             "skeleton scaled to the avatar: %.1f kg, largest joint-centre error %.2e mm", mass, result.max_error_mm
         )
-    skeleton = Skeleton(osim, check=given)  # the one iavca scaled needs no check
+    skeleton = user if given else Skeleton(osim, check=False)  # the one iavca scaled needs no check
     resolved, rest_poses = skeleton.pose(rest_deg, degrees=True)
     if not given:  # the avatar's bones as the scaled skeleton's geometry (a user's model is left alone)
         from ..skeleton.geometry import attach_bone_geometry
@@ -300,7 +349,7 @@ def prepare(
     from ..io.materials import element_wave_speeds, load_materials
 
     assessor = PoseAssessor.fit(model, parts.segmentation, wave_speed_m_s=element_wave_speeds(model, load_materials()))
-    return Repositioner(
+    rep = Repositioner(
         model=model,
         parts=parts,
         joints_mm=joints,
@@ -312,7 +361,46 @@ def prepare(
         deformer_name=deformer,
         assessor=assessor,
         gate=Gate.fit(model, parts, assessor, settings),
+        driver=TemplateDriver(skeleton, mapper),
     )
+    return rep.driven_by(user, body_map) if user is not None and not given else rep
+
+
+def _is_template_family(skeleton) -> bool:
+    """Whether a model has the template's bodies (iavca's own skeleton, e.g. one it scaled)."""
+    from ..data import package_toml
+
+    return set(skeleton.bodies) == set(package_toml("iavca.skeletons", "segments.toml"))
+
+
+def _user_driver(user, body_map, mapper: PoseMapper, template, compared):
+    """A :class:`~iavca.skeleton.drive.UserDriver` for a user's model, with its body map named
+    or detected, reporting on the ``compared`` segments; a model no shipped map explains is
+    refused, naming its unexplained bodies."""
+    from ..skeleton.bodymap import BodyMapError, detect_body_map, load_body_map, unexplained_bodies
+    from ..skeleton.drive import UserDriver
+
+    if body_map is not None:
+        chosen = load_body_map(body_map)
+    else:
+        chosen = detect_body_map(user.bodies)
+        if chosen is None:
+            left, closest = unexplained_bodies(user.bodies)
+            hint = f"closest shipped map: {closest.name} ({closest.source})" if closest else "no shipped map is close"
+            raise BodyMapError(
+                f"no body map for this model: no shipped map ({', '.join(_shipped_names())}) explains its bodies "
+                f"{', '.join(left)}; {hint}. Write a body map for it (docs/skeleton.md, 'Your own OpenSim model') "
+                "and pass it with --map FILE.toml",
+                path=user.path,
+            )
+    log.info("%s drives the avatar through the body map %s (%s)", user.path.name, chosen.name, chosen.source)
+    return UserDriver.fit(user, chosen, mapper, template, compared)
+
+
+def _shipped_names() -> list[str]:
+    from ..skeleton.bodymap import shipped_body_maps
+
+    return sorted(shipped_body_maps())
 
 
 def reposition(

@@ -1,0 +1,196 @@
+"""A user's own OpenSim model drives the avatar (``--osim``): the six public model families in
+tests/data/osim (unmodified, xz-compressed; README there), body maps, registration, fidelity."""
+
+from __future__ import annotations
+
+import json
+import lzma
+from pathlib import Path
+
+import numpy as np
+import opensim as osim
+import pytest
+from scipy.spatial.transform import Rotation
+
+from iavca.avatars.make import make
+from iavca.cli import main
+from iavca.skeleton.bodymap import BodyMapError, detect_body_map, load_body_map
+from iavca.skeleton.model import Skeleton
+from iavca.skeleton.motion import write_motion
+from iavca.skeleton.sweeps import composed_motion
+
+DATA = Path(__file__).parent / "data" / "osim"
+#: model file -> the body map it must be detected as
+FAMILIES = {
+    "FullBodyModel_Hamner2010_v2_0": "hamner",
+    "gait2392_thelen2003muscle": "gait2392",
+    "Rajagopal2016": "rajagopal",
+    "RajagopalLaiUhlrich2023": "rajagopal",
+    "LaiUhlrich2022": "rajagopal",
+    "Model_Pose2Sim_simple": "pose2sim",
+}
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory) -> dict[str, Path]:
+    """The six models decompressed into a scratch folder."""
+    where = tmp_path_factory.mktemp("osim")
+    out = {}
+    for name in FAMILIES:
+        out[name] = where / f"{name}.osim"
+        out[name].write_bytes(lzma.decompress((DATA / f"{name}.osim.xz").read_bytes()))
+    return out
+
+
+@pytest.fixture(scope="module")
+def rep(tmp_path_factory):
+    from iavca.repositioning.pipeline import prepare
+
+    return prepare(make(preset="female_small", resolution="small"), tmp_path_factory.mktemp("fit"))
+
+
+def _frames(skeleton: Skeleton, n: int) -> list[dict]:
+    _, values = composed_motion(skeleton, n)
+    return [skeleton.resolve({k: v[i] for k, v in values.items()}, degrees=False).values for i in range(n)]
+
+
+@pytest.mark.parametrize("name", FAMILIES)
+def test_each_family_is_detected_and_drives_the_avatar_within_half_a_degree(models, rep, name):
+    user = Skeleton(models[name], check=False)
+    assert detect_body_map(user.bodies).name == FAMILIES[name]
+    driven = rep.driven_by(user)
+    assert driven.user_model and driven.skeleton is user
+    reg = driven.driver.registration
+    assert 0.7 < reg.scale < 1.0  # the models are ~1.75-1.8 m, the avatar 1.52 m
+    assert max(reg.axis_error_deg.values()) < 2.0  # the legs' axes differ by the models' geometry
+    worst = 0.0
+    for fr in driven.poses(_frames(user, 5), [f"f{k}" for k in range(5)]):
+        assert fr.quality.n_inverted == 0
+        worst = max(worst, fr.fidelity.worst_deg)
+        # every body the avatar moves rigidly is compared
+        assert {"pelvis", "femur_r", "tibia_l", "calcn_r"} <= set(fr.fidelity.body_deg)
+    assert worst <= 1e-6  # the target is 0.5 deg; the bones follow exactly, to rounding
+
+
+def test_bones_follow_opensim_itself(models, rep):
+    """Independent of iavca's kinematics: each body's rotation relative to its parent from
+    OpenSim's own API against the posed mesh's bone nodes fitted by SVD in this test."""
+    path = models["LaiUhlrich2022"]
+    driven = rep.driven_by(path)
+    user = driven.skeleton
+    values = _frames(user, 5)[2]  # mid-stride
+    fr = driven.pose(values, "stride")
+    m = osim.Model(str(path))
+    state = m.initSystem()
+
+    def relative(vals, child, parent):
+        for c in m.getCoordinateSet():
+            if not c.getLocked(state):
+                c.setValue(state, vals[c.getName()], False)
+        m.realizePosition(state)
+        b = m.getBodySet()
+        # A.findTransformBetween(B) is A's frame in B's; kept in a name: R() refers into it
+        x = b.get(child).findTransformBetween(state, b.get(parent))
+        rot = x.R()
+        return np.array([[rot.get(i, j) for j in range(3)] for i in range(3)])  # child in parent
+
+    seg = rep.parts.segmentation
+    a = np.array([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])  # OpenSim ground -> avatar axes
+
+    def bone_rotation(name):
+        k = seg.segments.index(name)
+        nodes = np.flatnonzero((seg.node_segment == k) & seg.node_is_bone)
+        x = rep.model.nodes_mm[nodes] - rep.model.nodes_mm[nodes].mean(axis=0)
+        y = fr.nodes_mm[nodes] - fr.nodes_mm[nodes].mean(axis=0)
+        u, _, vt = np.linalg.svd(x.T @ y)
+        return vt.T @ np.diag([1, 1, np.sign(np.linalg.det(vt.T @ u.T))]) @ u.T
+
+    ref = driven.rest_values
+    for child, parent in (("femur_r", "pelvis"), ("tibia_r", "femur_r"), ("humerus_l", "torso")):
+        # the child's change relative to the parent, in the parent's frame at the registered pose
+        change = relative(values, child, parent) @ relative(ref, child, parent).T
+        bp = bone_rotation(parent if parent != "torso" else "thorax")
+        bc = bone_rotation(child)
+        # in ground at the registered pose: parent's ground rotation there
+        for c in m.getCoordinateSet():
+            if not c.getLocked(state):
+                c.setValue(state, ref[c.getName()], False)
+        m.realizePosition(state)
+        x = m.getBodySet().get(parent).getTransformInGround(state)
+        r = x.R()
+        p0 = np.array([[r.get(i, j) for j in range(3)] for i in range(3)])
+        expected = a @ p0 @ change @ p0.T @ a.T
+        angle = np.degrees(Rotation.from_matrix(expected.T @ bp.T @ bc).magnitude())
+        assert angle < 1e-6, (child, angle)
+
+
+def test_cli_repose_with_a_users_model(models, tmp_path, capsys):
+    user = Skeleton(models["Rajagopal2016"], check=False)
+    times, values = composed_motion(user, 4)
+    names = list(values)
+    write_motion(
+        tmp_path / "m.mot", times, names, np.array([[user.info(n).from_si(v) for v in values[n]] for n in names]).T
+    )
+    out = tmp_path / "out"
+    args = ["repose", "preset:female_small", "--resolution", "small", "--osim", str(models["Rajagopal2016"])]
+    assert main([*args, "--motion", str(tmp_path / "m.mot"), "-o", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "follow deg" in printed
+    q = json.loads((out / "quality.json").read_text())
+    assert q["driver"]["kind"] == "user model" and q["driver"]["body_map"] == "rajagopal"
+    assert sorted(q["driver"]["unmapped_bodies"]) == ["patella_l", "patella_r"]
+    assert len(q["records"]) == 4 and max(r["fidelity_deg"] for r in q["records"]) <= 0.5
+    assert q["clamped"] == {}  # the model's own ranges: nothing clamped
+    # the named poses are the template's values: refused with a user's model
+    assert main([*args, "--pose", "sitting", "-o", str(tmp_path / "out2")]) == 1
+    assert "named poses" in capsys.readouterr().err
+
+
+def _model_with(tmp_path: Path, extra: str) -> Path:
+    """gait2392 with one more body, ``extra``, on the torso (no shipped map explains it)."""
+    m = osim.Model(str(tmp_path / "src.osim"))
+    body = osim.Body(extra, 1.0, osim.Vec3(0), osim.Inertia(0.01, 0.01, 0.01))
+    torso = m.getBodySet().get("torso")
+    joint = osim.WeldJoint(f"{extra}_weld", torso, osim.Vec3(0, 0.3, 0), osim.Vec3(0), body, osim.Vec3(0), osim.Vec3(0))
+    m.addBody(body)
+    m.addJoint(joint)
+    m.finalizeConnections()
+    out = tmp_path / f"with_{extra}.osim"
+    m.printToXML(str(out))
+    return out
+
+
+def test_an_unknown_model_is_refused_naming_its_bodies(models, rep, tmp_path):
+    (tmp_path / "src.osim").write_bytes(models["gait2392_thelen2003muscle"].read_bytes())
+    path = _model_with(tmp_path, "jetpack")
+    with pytest.raises(BodyMapError) as err:
+        rep.driven_by(path)
+    text = str(err.value)
+    assert "jetpack" in text and "--map" in text and "gait2392" in text
+    # a body map that lists it as unmapped makes it work
+    src = load_body_map("gait2392").source.read_text()
+    (tmp_path / "mine.toml").write_text(src + '\n[unmapped]\njetpack = "carried on the back"\n')
+    driven = rep.driven_by(path, tmp_path / "mine.toml")
+    assert driven.driver.body_map.unmapped == {"jetpack": "carried on the back"}
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (lambda t: t.replace('femur_r = "femur_r"', 'femur_r = "femur_x"'), "does not have: femur_x"),
+        (
+            lambda t: t.replace('tibia_r = "tibia_r"', 'tibia_r = "calcn_r"') + '[unmapped]\ntibia_r = "x"\n',
+            "whose parent is talus_r",
+        ),
+        (lambda t: t.replace('pelvis = "pelvis"', 'pelvis = "pelvis"\nwing_r = "torso"'), "segments the avatar"),
+        (lambda t: t.replace("extension = [17, 16, 15, 14, 12, 12]", "extension = [1, 2]"), "malformed shares"),
+        (lambda t: t.replace('["lumbar5", "lumbar4"', '["lumbar4", "lumbar5"'), "parent segment is pelvis"),
+        (lambda t: t + "\nwhatever = 1\n", "unknown key"),
+    ],
+)
+def test_bad_body_maps(models, rep, tmp_path, edit, message):
+    path = tmp_path / "map.toml"
+    path.write_text(edit(load_body_map("hamner").source.read_text()))
+    with pytest.raises(BodyMapError, match=message) as err:
+        rep.driven_by(models["FullBodyModel_Hamner2010_v2_0"], path)
+    assert str(path) in str(err.value)
