@@ -109,13 +109,13 @@ def test_coordinate_names_follow_opensim_full_body_models(skeleton):
 
 def test_resolve_clamps_and_warns_or_raises(skeleton, caplog):
     with caplog.at_level(logging.WARNING):
-        r = skeleton.resolve({"knee_angle_r": -130.0, "hip_flexion_l": 45.0})
-    assert [(c.name, c.requested, round(c.applied, 9)) for c in r.clamped] == [("knee_angle_r", -130.0, -120.0)]
-    assert r.values["knee_angle_r"] == pytest.approx(np.radians(-120))
+        r = skeleton.resolve({"knee_angle_r": -170.0, "hip_flexion_l": 45.0})
+    assert [(c.name, c.requested, round(c.applied, 9)) for c in r.clamped] == [("knee_angle_r", -170.0, -155.0)]
+    assert r.values["knee_angle_r"] == pytest.approx(np.radians(-155))
     assert r.values["hip_flexion_l"] == pytest.approx(np.radians(45))
-    assert "knee_angle_r -130 -> -120" in caplog.text
-    with pytest.raises(PoseError, match=r"knee_angle_r = -130 is outside its range \[-120, 10\]"):
-        skeleton.resolve({"knee_angle_r": -130.0}, strict=True)
+    assert "knee_angle_r -170 -> -155" in caplog.text
+    with pytest.raises(PoseError, match=r"knee_angle_r = -170 is outside its range \[-155, 10\]"):
+        skeleton.resolve({"knee_angle_r": -170.0}, strict=True)
     with pytest.raises(
         UnknownNameError, match="unknown coordinate of iavca_template 'hip_flex_r'; closest: hip_flexion_r"
     ):

@@ -194,3 +194,83 @@ def test_bad_body_maps(models, rep, tmp_path, edit, message):
     with pytest.raises(BodyMapError, match=message) as err:
         rep.driven_by(models["FullBodyModel_Hamner2010_v2_0"], path)
     assert str(path) in str(err.value)
+
+
+#: coordinate map each family's motions need on the template path (None: same names and signs)
+COORDINATE_MAPS = {
+    "FullBodyModel_Hamner2010_v2_0": None,
+    "gait2392_thelen2003muscle": None,
+    "Rajagopal2016": "rajagopal",
+    "RajagopalLaiUhlrich2023": "rajagopal",
+    "LaiUhlrich2022": "rajagopal",
+    "Model_Pose2Sim_simple": "pose2sim",
+}
+
+
+def _template_name_and_scale(cmap, name: str) -> tuple[str, float]:
+    if cmap is None:
+        return name, 1.0
+    target = cmap.rename.get(name, name)
+    return target, cmap.scale.get(target, 1.0)
+
+
+@pytest.mark.parametrize("name", FAMILIES)
+def test_template_ranges_hold_every_familys_ranges(models, name):
+    """No motion inside its own model's range is clamped on the template path (ranges wider
+    than +-180 deg, LaiUhlrich 2022's "unbounded" +-10 and +-100 rad, count as +-180)."""
+    from iavca.skeleton.model import RANGE_ROUNDING
+    from iavca.skeleton.motion import load_map
+
+    template = Skeleton()
+    user = Skeleton(models[name], check=False)
+    cmap = load_map(COORDINATE_MAPS[name]) if COORDINATE_MAPS[name] else None
+    checked = 0
+    for cname, info in user.coordinates.items():
+        if info.dependent or (cmap is not None and cname in cmap.drop):
+            continue
+        target, scale = _template_name_and_scale(cmap, cname)
+        assert target in template.coordinates, cname
+        low, high = sorted(scale * v for v in info.range)
+        if info.rotational:
+            low, high = max(low, -np.pi), min(high, np.pi)
+        t_low, t_high = template.coordinates[target].range
+        assert t_low - RANGE_ROUNDING <= low and high <= t_high + RANGE_ROUNDING, (cname, info.range, (t_low, t_high))
+        checked += 1
+    assert checked >= 20
+
+
+@pytest.mark.parametrize("name", FAMILIES)
+def test_coordinate_maps_signs_agree_with_the_source_model(models, name):
+    """Each coordinate at 60 % of its range, alone: every body's rotation relative to its parent
+    (in the parent's frame) turns the same in the template, through the map, as in the source
+    model, except the coupled knees and the lumbar bending and rotation spread over five levels."""
+    from iavca.skeleton.motion import load_map
+
+    template = Skeleton()
+    user = Skeleton(models[name], check=False)
+    cmap = load_map(COORDINATE_MAPS[name]) if COORDINATE_MAPS[name] else None
+    bodies = [(b, user.joint_parent[j]) for j, b in user.joint_child.items() if b in template.bodies]
+    bodies = [(b, p) for b, p in bodies if p in template.bodies or p == "ground"]
+
+    def relative(poses, child, parent):
+        r = {n: poses.rotations[k] for k, n in enumerate(poses.bodies)}
+        return (np.eye(3) if parent == "ground" else r[parent]).T @ r[child]
+
+    base_u = user.forward_kinematics(user.resolve({}, warn=False).values)
+    base_t = template.forward_kinematics(template.resolve({}, warn=False).values)
+    for cname, info in user.coordinates.items():
+        if not info.rotational or info.dependent or info.locked or cname.startswith(("knee_angle", "lumbar", "L5_S1")):
+            continue
+        value = info.default + 0.6 * (min(info.range[1], np.pi) - info.default)
+        target, scale = _template_name_and_scale(cmap, cname)
+        t_default = template.coordinates[target].default
+        pu = user.forward_kinematics(user.resolve({cname: value}, degrees=False, warn=False).values)
+        change = scale * (value - info.default)
+        pt = template.forward_kinematics(template.resolve({target: t_default + change}, degrees=False).values)
+        for child, parent in bodies:
+            if parent not in ("ground", *template.bodies) or (child, parent) == ("torso", "pelvis"):
+                continue
+            cu = relative(pu, child, parent) @ relative(base_u, child, parent).T
+            ct = relative(pt, child, parent) @ relative(base_t, child, parent).T
+            angle = np.degrees(Rotation.from_matrix(cu.T @ ct).magnitude())
+            assert angle < 1e-3, (cname, child, parent, angle)

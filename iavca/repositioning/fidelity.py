@@ -22,13 +22,15 @@ from scipy.spatial.transform import Rotation
 @dataclass(frozen=True)
 class Fidelity:
     """One frame: the worst rotation error (deg) over the compared bodies and which body, the
-    worst joint-centre distance (mm) and which body, and every body's rotation error (deg)."""
+    worst joint-centre distance (mm) and which body, and every body's rotation error (deg) and
+    joint-centre distance (mm)."""
 
     worst_deg: float
     worst_body: str
     centre_mm: float
     centre_body: str
     body_deg: Mapping[str, float]
+    body_centre_mm: Mapping[str, float]
 
     def to_dict(self) -> dict:
         return {
@@ -37,6 +39,7 @@ class Fidelity:
             "joint_centre_mm": self.centre_mm,
             "joint_centre_body": self.centre_body,
             "fidelity_body_deg": dict(self.body_deg),
+            "joint_centre_body_mm": dict(self.body_centre_mm),
         }
 
 
@@ -103,4 +106,4 @@ def measure(
         distances[pair.body] = float(np.linalg.norm(centre - driven.user_centres_mm[k]))
     worst = max(errors, key=errors.get)
     far = max(distances, key=distances.get)
-    return Fidelity(errors[worst], worst, distances[far], far, errors)
+    return Fidelity(errors[worst], worst, distances[far], far, errors, distances)

@@ -28,6 +28,12 @@ from .bindings import opensim as osim
 log = logging.getLogger(__name__)
 
 
+#: How far (rad or m) a value may lie beyond a range before it counts as clamped: the public
+#: models write their ranges rounded to 4 decimals (+-1.5708 for +-90 deg), and a motion at
+#: its own model's bound must not be reported clamped by another model's exact bound.
+RANGE_ROUNDING = 1e-4
+
+
 class PoseError(IavcaError):
     """A pose that cannot be applied (out of range in strict mode, locked, unknown names)."""
 
@@ -216,14 +222,14 @@ class Skeleton:
                     ignored.append(name)
                 continue
             low, high = info.range
-            if value < low - 1e-12 or value > high + 1e-12:
+            if value < low - RANGE_ROUNDING or value > high + RANGE_ROUNDING:
                 conv = info.from_si if degrees else float
                 c = Clamped(name, float(raw), conv(min(max(value, low), high)), conv(low), conv(high))
                 if strict:
                     raise PoseError(f"coordinate {name} = {raw:g} is outside its range [{c.low:g}, {c.high:g}]")
                 clamped.append(c)
                 value = min(max(value, low), high)
-            out[name] = value
+            out[name] = value  # within the rounding of a bound: kept as given
         self._apply_couplers(out)
         if clamped and warn:
             log.warning(

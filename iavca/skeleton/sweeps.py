@@ -125,13 +125,18 @@ def composed_motion(skeleton, n_frames: int = 40) -> tuple[np.ndarray, dict[str,
     return np.arange(n_frames) / 30.0, values
 
 
+#: Sweeps of a wider range stop here (rad): LaiUhlrich 2022 gives its arm and pelvis rotations
+#: +-10 and +-100 rad, i.e. no bound.
+SWEEP_LIMIT_RAD = math.pi
+
+
 def coordinate_sweeps(skeleton, steps: int = 7) -> list[tuple[str, float]]:
-    """Every free rotational coordinate at ``steps`` values evenly across its full range (the
-    others at their defaults): (coordinate, value SI) per frame."""
+    """Every free rotational coordinate at ``steps`` values evenly across its full range (at
+    most +-180 deg), the others at their defaults: (coordinate, value SI) per frame."""
     out = []
     for name, info in skeleton.coordinates.items():
         if not info.rotational or info.locked or info.dependent:
             continue
-        low, high = info.range
+        low, high = max(info.range[0], -SWEEP_LIMIT_RAD), min(info.range[1], SWEEP_LIMIT_RAD)
         out.extend((name, float(v)) for v in np.linspace(low, high, steps))
     return out
