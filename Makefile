@@ -40,6 +40,7 @@ bench: install
 	$(BIN)/python bench/bench_figure9.py
 	$(BIN)/python bench/bench_deformers.py
 	$(BIN)/python bench/bench_skeleton.py
+	$(BIN)/python bench/bench_fidelity.py
 	$(BIN)/python bench/bench_avatars.py
 	$(BIN)/python bench/bench_parts.py
 	$(BIN)/python bench/bench_motion.py

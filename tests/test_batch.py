@@ -9,6 +9,7 @@ import os
 import signal
 import threading
 import time
+from pathlib import Path
 
 import pytest
 
@@ -64,6 +65,40 @@ def test_a_motion_case_streams_its_frames_into_one_series(tmp_path, cluster):
     (series,) = (out / "cases" / name).glob("*.h5")
     with h5py.File(series) as h5:
         assert sorted(h5["geometry"]) == ["0", "1", "2"] and h5["geometry/2"].shape[1] == 3
+
+
+def test_a_motion_driven_by_its_own_opensim_model(tmp_path, cluster):
+    import lzma
+
+    import numpy as np
+
+    from iavca.skeleton.model import Skeleton
+    from iavca.skeleton.motion import write_motion
+    from iavca.skeleton.sweeps import composed_motion
+
+    client, _ = cluster
+    model = tmp_path / "pose2sim.osim"
+    data = Path(__file__).parent / "data" / "osim" / "Model_Pose2Sim_simple.osim.xz"
+    model.write_bytes(lzma.decompress(data.read_bytes()))
+    user = Skeleton(model, check=False)
+    times, values = composed_motion(user, 3)
+    names = list(values)
+    write_motion(
+        tmp_path / "reach.mot", times, names, np.array([[user.info(n).from_si(v) for v in values[n]] for n in names]).T
+    )
+    plan = tmp_path / "plan.toml"
+    plan.write_text(
+        'resolution = "small"\ndeformers = ["dqs"]\n'
+        'motions = [{ file = "reach.mot", osim = "pose2sim.osim", map = "pose2sim" }]\n'
+        '[[avatars]]\npreset = "female_small"\n'
+    )
+    rows, failed = run_batch(plan, tmp_path / "out", client=client, progress=False)
+    assert failed == 0 and rows[0]["frames"] == 3
+    assert rows[0]["fidelity_deg"] <= 0.5 and rows[0]["inverted"] == 0
+    # the body map must exist
+    plan.write_text(plan.read_text().replace('map = "pose2sim"', 'map = "nosuchmap"'))
+    with pytest.raises(InputError, match=r"motions\[0\]\.map"):
+        read_plan(plan)
 
 
 def test_example_plan_parses(tmp_path):

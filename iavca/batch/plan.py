@@ -26,7 +26,7 @@ from ..errors import InputError
 SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]{0,63}")
 TOP_KEYS = {"resolution", "deformers", "poses", "motions", "outputs", "avatars"}
 AVATAR_KEYS = {"name", "preset", "spec", "file"}
-MOTION_KEYS = {"file", "map", "stride"}
+MOTION_KEYS = {"file", "map", "stride", "osim"}
 OUTPUT_KEYS = {"vtu", "png"}
 
 EXAMPLE_PLAN = """\
@@ -36,6 +36,7 @@ deformers = ["dqs"]             # any registered deformer (iavca plugins)
 poses = ["sitting", "squatting"]  # named poses: standing, walking, running, sitting, squatting
 
 # motions = [{ file = "walk.mot", map = "rajagopal", stride = 2 }]   # paths relative to this file
+# motions = [{ file = "squat.mot", osim = "LaiUhlrich2022_scaled.osim" }]  # driven by its own model
 
 [outputs]
 vtu = true                      # the repositioned model of each pose (motions: XDMF series)
@@ -89,6 +90,8 @@ class Case:
         }
         if self.motion:
             out["motion_sha256"] = file_hash(Path(self.motion["file"]))
+            if "osim" in self.motion:
+                out["osim_sha256"] = file_hash(Path(self.motion["osim"]))
         if "file" in self.avatar:
             out["avatar_sha256"] = file_hash(Path(self.avatar["file"]))
         return out
@@ -175,6 +178,7 @@ def read_plan(path: str | Path) -> list[Case]:
     from ..data import read_toml_file
     from ..plugins import deformers as registered_deformers
     from ..repositioning.pipeline import DEFAULT_DEFORMER
+    from ..skeleton.bodymap import shipped_body_maps
     from ..skeleton.motion import shipped_maps
     from ..skeleton.poses import named_poses
 
@@ -203,9 +207,12 @@ def read_plan(path: str | Path) -> list[Case]:
             raise check.fail("a motion needs a file", f"motions[{k}].file", "a .mot path", "none")
         motion = {"file": check.file(m["file"], f"motions[{k}].file")}
         check.name(Path(motion["file"]).stem, f"motions[{k}].file (its name)")
+        if "osim" in m:  # the user's own model drives the avatar; "map" then names its body map
+            motion["osim"] = check.file(m["osim"], f"motions[{k}].osim")
         if "map" in m:
             name = check.string(m["map"], f"motions[{k}].map")  # a shipped map, else a map file
-            motion["map"] = name if name in shipped_maps() else check.file(name, f"motions[{k}].map")
+            shipped = shipped_body_maps() if "osim" in motion else shipped_maps()
+            motion["map"] = name if name in shipped else check.file(name, f"motions[{k}].map")
         if "stride" in m:
             stride = m["stride"]
             if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:

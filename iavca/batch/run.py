@@ -141,8 +141,11 @@ def _run_case(case: Case, rep):
     if case.pose:
         times, frames = pose_frames(rep.skeleton, case.pose)
     else:
+        coordinate_map = case.motion.get("map")
+        if "osim" in case.motion:  # the user's model drives; its body map replaces the coordinate map
+            rep, coordinate_map = rep.driven_by(case.motion["osim"], case.motion.get("map")), None
         times, frames = motion_frames(
-            rep.skeleton, case.motion["file"], map_name=case.motion.get("map"), stride=int(case.motion.get("stride", 1))
+            rep.skeleton, case.motion["file"], map_name=coordinate_map, stride=int(case.motion.get("stride", 1))
         )
     return times, rep.poses(
         (f.values for f in frames), [case.what] * len(frames), improve=improves(case.motion is not None)

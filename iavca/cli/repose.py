@@ -58,15 +58,10 @@ def _applied_mot(path: Path, skeleton, times, resolved) -> None:
 def _frames(skeleton, args, *, user_model: bool = False):
     """[(name, times, resolved frames, is a motion)] for the motion and the named poses (with a
     user's model driving, ``--map`` named its body map: the motion is in its own coordinates)."""
-    from ..repositioning.pipeline import motion_frames, pose_frames
+    from ..repositioning.pipeline import motion_frames, named_poses_refused, pose_frames
 
     if user_model and args.pose:
-        raise InputError(
-            "the named poses are the template's coordinate values, not those of the model given",
-            field="--pose",
-            expected="with --osim of another family: --motion or --set in that model's coordinates",
-            actual=", ".join(args.pose),
-        )
+        raise named_poses_refused("--pose", ", ".join(args.pose))
     out = []
     if args.motion:
         times, frames = motion_frames(

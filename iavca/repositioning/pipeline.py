@@ -266,6 +266,16 @@ def motion_frames(
     return list(motion.times_s), resolve_motion(skeleton, motion, strict=strict)
 
 
+def named_poses_refused(field: str, names: str) -> InputError:
+    """The error for named poses with a user's model driving (they are the template's values)."""
+    return InputError(
+        "the named poses are the template's coordinate values, not those of the model given",
+        field=field,
+        expected="with a user's model: a motion, or coordinate values in its own coordinates",
+        actual=names,
+    )
+
+
 def improves(is_motion: bool, asked: bool | None = None) -> bool:
     """Whether frames end with the finishing pass (volume restored, then smoothed): ``asked`` if
     given, else for a pose and not for a motion's frames (the pass costs seconds per frame)."""
@@ -416,6 +426,7 @@ def reposition(
     deformer: str = DEFAULT_DEFORMER,
     resolution: str = "standard",
     osim: str | Path | None = None,
+    body_map: str | Path | None = None,
     improve: bool | None = None,
     workdir: str | Path | None = None,
     workers: int = 1,
@@ -431,7 +442,11 @@ def reposition(
         translations; unnamed coordinates keep their defaults, out-of-range ones are clamped).
     :param motion: a ``.mot`` file instead: through the coordinate map ``map_name`` if given,
         windowed to ``start_s``-``end_s``, every ``stride``-th frame or resampled at ``rate_hz``.
-    :param osim: a scaled skeleton to use instead of scaling the template to the avatar.
+    :param osim: the OpenSim model whose coordinates ``pose`` and ``motion`` give: a user's model
+        of a known family (registered to the avatar, see :func:`prepare`) or iavca's scaled
+        skeleton; default the template scaled to the avatar.
+    :param body_map: with a user's model, its body map (default: detected); ``map_name`` is then
+        not used (the motion is in the model's own coordinates).
     :param improve: end each frame's quality gate with the finishing pass, the soft-tissue
         volume restored and the smoothing pass (default: for a pose, not for a motion).
     :param restore_volume: with the finishing pass, restore the volume (else only smooth).
@@ -454,7 +469,13 @@ def reposition(
         )
     model = avatar if isinstance(avatar, FEModel) else load_avatar(str(avatar), resolution)
     with tempfile.TemporaryDirectory(prefix="iavca-") as scratch:
-        rep = prepare(model, workdir if workdir is not None else scratch, deformer=deformer, osim=osim)
+        rep = prepare(
+            model, workdir if workdir is not None else scratch, deformer=deformer, osim=osim, body_map=body_map
+        )
+        if rep.user_model:
+            map_name = None
+            if isinstance(pose, str):
+                raise named_poses_refused("pose", pose)
         if motion is not None:
             _, frames = motion_frames(
                 rep.skeleton, motion, map_name=map_name, start_s=start_s, end_s=end_s, stride=stride, rate_hz=rate_hz
