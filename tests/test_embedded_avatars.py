@@ -292,9 +292,10 @@ def test_a_resolution_naming_an_unknown_labelled_tissue_is_refused():
 
 def test_needle_elements_are_lifted_within_the_surface_bounds(small_std):
     """A needle made in the small standard mesh (a free muscle node pushed to 0.05 mm from its
-    element's opposite face) is lifted back above the bound; inner bone and joint nodes stay,
-    no node moves farther than its bound, nothing inverts."""
-    from iavca.avatars.individual import NEEDLE_ALTITUDE_MM, NEEDLE_SKIN_MOVE_MM, _lift_needles
+    element's opposite face) is lifted back above the bound, and so are the mesh's own (the
+    chin's: the mandible's inside); joint nodes stay, no node moves farther than its bound
+    (the lift's, then the relocation's), nothing inverts."""
+    from iavca.avatars.individual import NEEDLE_ALTITUDE_MM, NEEDLE_RELOCATE_MM, NEEDLE_SKIN_MOVE_MM, _lift_needles
     from iavca.mesh.metrics import altitudes, needle_elements
     from iavca.mesh.smoothing import interface_nodes
     from iavca.mesh.topology import OPPOSITE_FACES
@@ -320,11 +321,11 @@ def test_needle_elements_are_lifted_within_the_surface_bounds(small_std):
     soft_node[model.tets[~bone_tet].ravel()] = True
     lifted = _lift_needles(squashed, small_std, bone_node, bone_node & soft_node)
     after = needle_elements(lifted, model.tets, NEEDLE_ALTITUDE_MM, np.radians(5.0))
-    assert e not in after and len(after) < len(before)
+    assert e not in after and len(after) == 0
     assert altitudes(lifted, model.tets[[e]])[0] >= NEEDLE_ALTITUDE_MM
     assert np.all(signed_volumes(lifted, model.tets) > 0)
     moved = np.linalg.norm(lifted - nodes, axis=1)
     inner_bone = bone_node.copy()
     inner_bone[model.tets[~bone_tet].ravel()] = False
-    assert moved[inner_bone].max() == 0.0 and moved[small_std.joint_nodes].max() == 0.0
-    assert moved[model.on_boundary].max() <= NEEDLE_SKIN_MOVE_MM + 1e-9
+    assert moved[inner_bone].max() <= NEEDLE_RELOCATE_MM + 1e-9 and moved[small_std.joint_nodes].max() == 0.0
+    assert moved[model.on_boundary].max() <= NEEDLE_SKIN_MOVE_MM + NEEDLE_RELOCATE_MM + 1e-9

@@ -140,9 +140,14 @@ def test_quality_gate_untangles_walking_and_moves_skin_only_a_little(tmp_path):
         + 1e-9
     )
     moved_nodes, offsets = result.repair_moves
-    assert np.array_equal(np.flatnonzero(move > 0), moved_nodes) and np.allclose(
-        deformed[moved_nodes] + offsets, result.nodes_mm[moved_nodes]
-    )
+    # the repair's moves (a motion's next frame starts from them), then the needle relocation's,
+    # each within its bound of where the repair left it
+    relocated = np.setdiff1d(np.flatnonzero(move > 0), moved_nodes)
+    assert np.all(np.isin(moved_nodes, np.flatnonzero(move > 0)))
+    repaired = deformed.copy()
+    repaired[moved_nodes] += offsets
+    assert np.all(np.linalg.norm(result.nodes_mm - repaired, axis=1) <= settings.needle_move_mm + 1e-9)
+    assert np.allclose(repaired[relocated], deformed[relocated])  # untouched by the repair
     # the same frame again, started from this repair (as a motion's next frame is): nothing left to do
     again = rep.pose(values, "walking", warm_start=result)
     assert again.inverted_before_repair == result.inverted_before_repair and again.quality.n_inverted == 0

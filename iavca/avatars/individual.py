@@ -39,6 +39,7 @@ from ..mesh.metrics import needle_elements
 from ..mesh.model import FEModel, connected_pieces
 from ..mesh.quality import assess, scaled_jacobians
 from ..mesh.rbf import ThinPlateSpline
+from ..mesh.relocate import relocate_needles
 from ..mesh.smoothing import improve_quality, interface_normals, mean_edge_lengths, untangle_patches_nodewise
 from ..mesh.untangling import untangle_region
 from .store import StandardAnatomy
@@ -64,6 +65,10 @@ NEEDLE_BONE_MOVE_MM = 2.0
 NEEDLE_SKIN_MOVE_MM = 1.0
 #: rounds of the lift, each seeded by what the last one left
 NEEDLE_ROUNDS = 3
+#: ... and what they leave is relocated, each node moving at most this far from where the lift
+#: left it (twice the altitude bound: a needle needs about that much, the skin and bones keep
+#: their shape to within it)
+NEEDLE_RELOCATE_MM = 1.0
 
 #: A joint centre this close to a bone's nodes pins the bone's affine map (the knee centre
 #: pins femur and tibia, the hip centre the femur).
@@ -132,7 +137,11 @@ def _lift_needles(
     (``on_bone_surface`` (N,) bool; ``bone_node`` (N,) bool: every bone node) by at most
     ``NEEDLE_BONE_MOVE_MM``, skin nodes by at most ``NEEDLE_SKIN_MOVE_MM`` (off the
     target skin by that much at most), inner bone and joint nodes never; up to
-    ``NEEDLE_ROUNDS`` rounds, each kept only when it leaves fewer needles and nothing inverted."""
+    ``NEEDLE_ROUNDS`` rounds, each kept only when it leaves fewer needles and nothing inverted;
+    what they leave is relocated one node at a time, each within ``NEEDLE_RELOCATE_MM`` of
+    where the lift left it, inner bone nodes too (a bone's inside, e.g. the mandible's, has its
+    own needles; its surface nodes stay within the bound), joint nodes never
+    (:func:`iavca.mesh.relocate.relocate_needles`)."""
     bound_rad = np.radians(NEEDLE_DIHEDRAL_DEG)
     needles = needle_elements(model.nodes_mm, model.tets, NEEDLE_ALTITUDE_MM, bound_rad)
     if not needles.size:
@@ -162,6 +171,19 @@ def _lift_needles(
         nodes, left = done.nodes_mm, after
         if not left.size:
             break
+    if left.size:  # what the untangler leaves, each free node moved to lift its star's worst
+        still = np.zeros(model.n_nodes, bool)
+        still[std.joint_nodes] = True  # inner bone nodes may move here: the bone's surface keeps its place
+        nodes = relocate_needles(
+            nodes,
+            model.tets,
+            model.node_elements,
+            ~still,
+            np.minimum(bound, NEEDLE_RELOCATE_MM),
+            min_altitude_mm=NEEDLE_ALTITUDE_MM,
+            min_dihedral_deg=NEEDLE_DIHEDRAL_DEG,
+        ).nodes_mm
+        left = needle_elements(nodes, model.tets, NEEDLE_ALTITUDE_MM, bound_rad)
     log.info("needle elements (altitude, dihedral): %d -> %d", needles.size, left.size)
     return nodes
 

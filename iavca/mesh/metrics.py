@@ -154,6 +154,21 @@ def _dihedrals_from_corners(p: np.ndarray) -> np.ndarray:
     return out
 
 
+def corner_measures(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """((M,) smallest altitude, (M,) smallest dihedral (rad), (M,) scaled Jacobian) of tets
+    given by their corners ``p`` (4, M, 3); the altitude is signed (negative when inverted)."""
+    volume, sj = _sj_from_corners(p, with_volumes=True)
+    ab, ac, ad = p[1] - p[0], p[2] - p[0], p[3] - p[0]
+    bc, bd = p[2] - p[1], p[3] - p[1]
+    area2 = np.maximum.reduce(
+        [_sq(np.cross(bc, bd)), _sq(np.cross(ac, ad)), _sq(np.cross(ab, ad)), _sq(np.cross(ab, ac))]
+    )
+    largest = np.sqrt(area2)  # twice the largest face area
+    altitude = np.where(largest > 0, 6.0 * volume / np.where(largest > 0, largest, 1.0), 0.0)  # 3 V / area
+    dihedral = np.nan_to_num(_dihedrals_from_corners(p), nan=0.0).min(axis=1)
+    return altitude, dihedral, sj
+
+
 def min_max_dihedral(
     nodes: np.ndarray, tets: np.ndarray, which: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:

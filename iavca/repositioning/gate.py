@@ -23,6 +23,7 @@ bounds are a :class:`~iavca.repositioning.settings.GateSettings`.
 from __future__ import annotations
 
 import logging
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
@@ -31,8 +32,10 @@ import numpy as np
 
 from ..anatomy.parts import Parts
 from ..mesh.contact import MARGIN_EDGES, BoneSurface, Obstacles
+from ..mesh.metrics import needle_elements
 from ..mesh.model import FEModel
 from ..mesh.quality import scaled_jacobians
+from ..mesh.relocate import relocate_needles
 from ..mesh.smoothing import mean_edge_lengths
 from .frame import Frame, StepResult
 from .pose_quality import RIGID_TOL_MM, PoseAssessor
@@ -324,6 +327,42 @@ class Gate:
             ), ()
 
         return self.holding_pushed(smooth, frame, "the smoothing pass")
+
+    def lift_needles(self, frame: Frame) -> StepResult:
+        """The frame's needle elements (below ``needle_altitude_mm`` or ``needle_dihedral_deg``
+        raised by ``needle_aim_margin``, among the elements the pose changed) lifted by
+        relocating their soft-tissue nodes one at a time
+        (:func:`~iavca.mesh.relocate.relocate_needles`: no element inverts or ends worse than
+        its star's worst), each within ``needle_move_mm``; :meth:`holding_pushed`. Not kept
+        when there is none."""
+        s = self.settings
+        soft = ~self.parts.segmentation.node_is_bone
+        reach = np.full(self.model.n_nodes, s.needle_move_mm)
+        aim = 1.0 + s.needle_aim_margin
+        start = time.perf_counter()
+
+        def lift(hold: np.ndarray) -> tuple[np.ndarray, tuple]:
+            free = soft.copy()
+            free[hold] = False
+            lifted = relocate_needles(
+                frame.nodes_mm,
+                self.model.tets,
+                self.model.node_elements,
+                free,
+                reach,
+                min_altitude_mm=aim * s.needle_altitude_mm,
+                min_dihedral_deg=aim * s.needle_dihedral_deg,
+                elements=frame.shapes.changed,
+            )
+            return lifted.nodes_mm, ()
+
+        changed = frame.shapes.changed
+        bounds = (aim * s.needle_altitude_mm, np.radians(aim * s.needle_dihedral_deg))
+        if not needle_elements(frame.nodes_mm, self.model.tets[changed], *bounds).size:
+            return StepResult(frame, False)
+        result = self.holding_pushed(lift, frame, "the needle relocation")
+        log.info("needle relocation: %.2f s", time.perf_counter() - start)
+        return result
 
     def holding_pushed(self, step: HeldStep, frame: Frame, what: str) -> StepResult:
         """``step(hold)`` run on ``frame``, ``hold`` (K,) the nodes it must keep still: first

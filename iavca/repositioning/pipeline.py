@@ -11,7 +11,8 @@ positions and a :class:`FrameResult`.
 Quality gate: a frame with inverted elements is repaired by moving soft-tissue nodes (bones and
 skin fixed), then, for the elements still inverted, their skin nodes too, within bounds of a few
 edge lengths (:func:`iavca.repositioning.repair.repair_frame`); bone nodes never move. A single
-pose then gets the finishing pass (:meth:`iavca.repositioning.gate.Gate.finish`). What cannot be
+pose then gets the finishing pass (:meth:`iavca.repositioning.gate.Gate.finish`), and every
+frame ends with its needle elements relocated (:meth:`~iavca.repositioning.gate.Gate.lift_needles`). What cannot be
 repaired stays counted in the result, and the caller decides (the CLI exits non-zero in
 ``--strict`` mode and says so loudly).
 """
@@ -167,6 +168,7 @@ class Repositioner:
         if improve:
             finished = self.gate.finish(frame, restore_volume)
             frame, smoothed, zones, bulge = finished.frame, finished.smoothed_nodes, finished.zones, finished.bulge_mm
+        frame = self.gate.lift_needles(frame).frame
         nodes = frame.nodes_mm
         if nodes is not deformed:  # how far the gate moved a skin node from where it was meant to be
             skin = self.model.boundary_nodes

@@ -87,6 +87,17 @@ class GateSettings:
     improve_edges: float = 1.0
     improve_skin_edges: float = 0.25
 
+    # -- the needle relocation (every frame) ---------------------------------------------------
+    #: the elements below either bound (an explicit solver's time step: smallest altitude over
+    #: the wave speed; 0.3 mm is ~0.2 us in soft tissue) have their soft nodes relocated
+    #: (:func:`iavca.mesh.relocate.relocate_needles`), each at most ``needle_move_mm`` far
+    needle_altitude_mm: float = 0.3
+    needle_dihedral_deg: float = 2.0
+    needle_move_mm: float = 1.0
+    #: the relocation aims this share above both bounds, so that what it lifts clears them
+    #: (aimed at the bounds themselves, a standard sitting kept one element at 0.299 mm)
+    needle_aim_margin: float = 0.1
+
     @property
     def first_pass(self) -> dict[str, int]:
         """The first repair pass's solver arguments (``stages``, ``iterations``)."""

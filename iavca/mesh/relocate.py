@@ -1,0 +1,157 @@
+"""Vertex relocation of needle and sliver elements: the targeted node moves that lift what an
+explicit solver's time step cannot take (smallest altitude or dihedral below a bound) without
+changing the mesh's connectivity.
+
+Each free node of an element below the bounds is moved, one at a time, to the best of a few
+trial positions (26 directions and the normal of its worst element's opposite face, at
+decreasing steps), judged over its star (the elements around it) by, in this order:
+
+1. the worst element's shape, ``q = min(altitude / a0, dihedral / d0, SJ / 0.05, 1)``
+   (inverted: negative), which must rise;
+2. then, at an equal worst, fewer elements of the star below 1;
+3. then the mean ``q`` of the star;
+
+among the trials that leave every element of the star that met the bounds (``q = 1``) meeting
+them: no new needle or sliver is made to mend another. So no element inverts, none ends worse
+than the worst of the star it was in, and an element's scaled Jacobian may fall (even below
+0.2, which the callers' share of such elements bounds) but not below 0.05. Each node stays within its own bound of where
+it started (``max_move_mm``). This is Freitag-style local optimisation of the
+star's minimum, by pattern search rather than by gradients (the measures are not smooth where
+their minimum switches element).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from .metrics import corner_measures, needle_elements
+
+log = logging.getLogger(__name__)
+
+#: Trial steps, in units of the altitude bound: a needle is mended by moving a node by about
+#: the bound; the smaller steps settle it where a larger one overshoots.
+STEPS = (1.0, 0.5, 0.25, 0.12, 0.06)
+#: Below this scaled Jacobian an element counts as badly as a needle: a sliver's neighbours may
+#: trade some shape for its lift, but none is pushed towards degenerate to mend another.
+SJ_FLOOR = 0.05
+#: The 26 directions of a 3 x 3 x 3 stencil, unit length.
+_GRID = np.array(
+    [(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1) if (i, j, k) != (0, 0, 0)], float
+)
+DIRECTIONS = _GRID / np.linalg.norm(_GRID, axis=1, keepdims=True)
+
+
+@dataclass(frozen=True)
+class Relocated:
+    """Nodes (N, 3) mm after :func:`relocate_needles`; the needle elements before and after,
+    the nodes moved and the rounds run."""
+
+    nodes_mm: np.ndarray
+    needles_before: int
+    needles_after: int
+    moved_nodes: int
+    rounds: int
+
+
+def _shape(nodes: np.ndarray, tets: np.ndarray, a0: float, d0: float) -> np.ndarray:
+    """(..., E) q of elements ``tets`` (E, 4) at positions ``nodes`` (..., N, 3):
+    min(altitude / a0, dihedral / d0, SJ / :data:`SJ_FLOOR`, 1), negative when inverted."""
+    p = np.moveaxis(nodes[..., tets, :], -2, 0)  # (4, ..., E, 3)
+    alt, dih, sj = corner_measures(p.reshape(4, -1, 3))
+    q = np.minimum.reduce([alt / a0, dih / d0, sj / SJ_FLOOR, np.ones_like(alt)])
+    flat = alt <= 0
+    q[flat] = -1.0 + np.minimum(alt[flat], 0.0)  # inverted or flat: worse than any shape
+    return q.reshape(p.shape[1:-1])
+
+
+def _best(q: np.ndarray, q0: np.ndarray) -> int | None:
+    """The best trial (rows of ``q`` (T, E)) better than the current star (``q0`` (E,)) by the
+    module's order; None if there is none."""
+    worst, count, mean = q.min(axis=1), -(q < 1.0).sum(axis=1), q.mean(axis=1)
+    w0, c0, m0 = q0.min(), -(q0 < 1.0).sum(), q0.mean()
+    tol = 1e-12
+    keeps = np.all(q[:, q0 >= 1.0] >= 1.0, axis=1)  # no element that met the bounds stops meeting them
+    better = keeps & (
+        (worst > w0 + tol) | ((np.abs(worst - w0) <= tol) & ((count > c0) | ((count == c0) & (mean > m0 + tol))))
+    )
+    if not better.any():
+        return None
+    idx = np.flatnonzero(better)
+    return int(idx[np.lexsort((mean[idx], count[idx], worst[idx]))[-1]])
+
+
+def relocate_needles(
+    nodes_mm: np.ndarray,
+    tets: np.ndarray,
+    node_elements,
+    movable: np.ndarray,
+    max_move_mm: np.ndarray,
+    *,
+    min_altitude_mm: float,
+    min_dihedral_deg: float,
+    origin_mm: np.ndarray | None = None,
+    rounds: int = 6,
+    elements: np.ndarray | None = None,
+) -> Relocated:
+    """Move free nodes of the elements below the bounds to lift them (see the module docstring).
+
+    :param nodes_mm: (N, 3) positions; ``tets`` (M, 4) positively oriented.
+    :param node_elements: each node's elements (:attr:`iavca.mesh.model.FEModel.node_elements`,
+        an :class:`~iavca.mesh.model.Adjacency`).
+    :param movable: (N,) bool, the nodes that may move; ``max_move_mm`` (N,) how far each may
+        end from ``origin_mm`` (default: where it starts).
+    :param rounds: passes over the nodes of the elements still below the bounds.
+    :param elements: (K,) the elements to look for needles in (default all; a posed frame's
+        changed elements: the others keep their rest shape). A move never makes a new needle
+        in the star it judges, so none appears elsewhere.
+    """
+    nodes = np.array(nodes_mm, dtype=np.float64)
+    origin = nodes.copy() if origin_mm is None else np.asarray(origin_mm, dtype=np.float64)
+    a0, d0 = float(min_altitude_mm), float(np.radians(min_dihedral_deg))
+    scope = np.arange(len(tets)) if elements is None else np.asarray(elements, dtype=np.int64)
+
+    def needles() -> np.ndarray:
+        return scope[needle_elements(nodes, tets[scope], a0, d0)]
+
+    before = needles()
+    left, moved, passes = before, set(), 0
+    while passes < rounds:
+        passes += 1
+        candidates = np.unique(tets[left])
+        candidates = candidates[movable[candidates]]
+        if not candidates.size:
+            break
+        changed = False
+        for v in candidates:
+            star = tets[node_elements.of(v)]
+            q = _shape(nodes, star, a0, d0)
+            if q.min() >= 1.0:
+                continue
+            worst = star[int(np.argmin(q))]
+            face = worst[worst != v]
+            normal = np.cross(nodes[face[1]] - nodes[face[0]], nodes[face[2]] - nodes[face[0]])
+            if np.dot(normal, nodes[v] - nodes[face[0]]) < 0:
+                normal = -normal
+            length = np.linalg.norm(normal)
+            dirs = DIRECTIONS if length == 0 else np.vstack([normal / length, DIRECTIONS])
+            trials = (nodes[v] + a0 * np.asarray(STEPS)[:, None, None] * dirs[None]).reshape(-1, 3)
+            trials = trials[np.linalg.norm(trials - origin[v], axis=1) <= max_move_mm[v]]
+            if not len(trials):
+                continue
+            local = np.unique(star)
+            sub = np.searchsorted(local, star)
+            pos = np.repeat(nodes[local][None], len(trials), axis=0)  # (T, L, 3) the star's nodes per trial
+            pos[:, np.searchsorted(local, v)] = trials
+            pick = _best(_shape(pos, sub, a0, d0), q)
+            if pick is not None:
+                nodes[v] = trials[pick]
+                moved.add(int(v))
+                changed = True
+        left = needles()
+        if not left.size or not changed:
+            break
+    log.info("needle elements relocated: %d -> %d (%d nodes moved)", before.size, left.size, len(moved))
+    return Relocated(nodes, int(before.size), int(left.size), len(moved), passes)
