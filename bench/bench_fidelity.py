@@ -23,6 +23,7 @@ import logging
 import lzma
 import tempfile
 import time
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -37,14 +38,7 @@ from iavca.skeleton.sweeps import composed_motion, coordinate_sweeps
 
 DATA = Path(__file__).resolve().parents[1] / "tests" / "data" / "osim"
 #: model -> the coordinate map its motions need on the template path (None: same names and signs)
-MODELS = {
-    "FullBodyModel_Hamner2010_v2_0": None,
-    "gait2392_thelen2003muscle": None,
-    "Rajagopal2016": "rajagopal",
-    "RajagopalLaiUhlrich2023": "rajagopal",
-    "LaiUhlrich2022": "rajagopal",
-    "Model_Pose2Sim_simple": "pose2sim",
-}
+MODELS = {n: r["coordinate_map"] or None for n, r in tomllib.loads((DATA / "families.toml").read_text()).items()}
 
 
 def model_files(where: Path) -> dict[str, Path]:

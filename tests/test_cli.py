@@ -46,3 +46,19 @@ def test_convert_and_errors(tmp_path, capsys):
     assert main(["quality", str(tmp_path / "missing.k")]) == 1
     err = capsys.readouterr().err
     assert err.startswith("iavca: error: ") and "no such file" in err and err.count("\n") == 1
+
+
+def test_strict_counts_needles_as_misses():
+    """``iavca repose --strict`` fails a frame with inverted elements or with an element below
+    the gate's needle bounds (altitude 0.3 mm, dihedral 2 deg)."""
+    from types import SimpleNamespace
+
+    from iavca.cli.repose import _missed
+    from iavca.repositioning.settings import GateSettings
+
+    s = GateSettings()
+    good = SimpleNamespace(n_inverted=0, min_altitude_mm=0.31, min_dihedral_deg=2.5)
+    assert _missed(good, s) == ""
+    assert _missed(SimpleNamespace(n_inverted=2, min_altitude_mm=0.4, min_dihedral_deg=3.0), s) == "2 inverted"
+    thin = SimpleNamespace(n_inverted=0, min_altitude_mm=0.12, min_dihedral_deg=1.5)
+    assert _missed(thin, s) == "altitude 0.120 < 0.3 mm, dihedral 1.50 < 2 deg"

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import lzma
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -20,15 +21,11 @@ from iavca.skeleton.motion import write_motion
 from iavca.skeleton.sweeps import composed_motion
 
 DATA = Path(__file__).parent / "data" / "osim"
+_TABLE = tomllib.loads((DATA / "families.toml").read_text())
 #: model file -> the body map it must be detected as
-FAMILIES = {
-    "FullBodyModel_Hamner2010_v2_0": "hamner",
-    "gait2392_thelen2003muscle": "gait2392",
-    "Rajagopal2016": "rajagopal",
-    "RajagopalLaiUhlrich2023": "rajagopal",
-    "LaiUhlrich2022": "rajagopal",
-    "Model_Pose2Sim_simple": "pose2sim",
-}
+FAMILIES = {name: row["body_map"] for name, row in _TABLE.items()}
+#: model file -> the coordinate map its motions need on the template path (None: same names and signs)
+COORDINATE_MAPS = {name: row["coordinate_map"] or None for name, row in _TABLE.items()}
 
 
 @pytest.fixture(scope="module")
@@ -194,17 +191,6 @@ def test_bad_body_maps(models, rep, tmp_path, edit, message):
     with pytest.raises(BodyMapError, match=message) as err:
         rep.driven_by(models["FullBodyModel_Hamner2010_v2_0"], path)
     assert str(path) in str(err.value)
-
-
-#: coordinate map each family's motions need on the template path (None: same names and signs)
-COORDINATE_MAPS = {
-    "FullBodyModel_Hamner2010_v2_0": None,
-    "gait2392_thelen2003muscle": None,
-    "Rajagopal2016": "rajagopal",
-    "RajagopalLaiUhlrich2023": "rajagopal",
-    "LaiUhlrich2022": "rajagopal",
-    "Model_Pose2Sim_simple": "pose2sim",
-}
 
 
 def _template_name_and_scale(cmap, name: str) -> tuple[str, float]:

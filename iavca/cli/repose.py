@@ -189,8 +189,8 @@ def _repose(args: argparse.Namespace, out: Path, start: float) -> int:
                     **(fr.fidelity.to_dict() if fr.fidelity is not None else {}),
                 }
             )
-            if fr.quality.n_inverted:
-                failed.append(label)
+            if problem := _missed(fr.quality, rep.gate.settings):
+                failed.append(f"{label} ({problem})")
         if not is_motion:
             posed = model.with_nodes(single[0])
             write_model(posed, out / f"{name}.vtu", overwrite=True)
@@ -219,10 +219,28 @@ def _repose(args: argparse.Namespace, out: Path, start: float) -> int:
         print(format_table(rows))
         print(f"wrote {args.output} ({time.perf_counter() - start:.1f} s)")
     if failed:
-        log.error("%d poses/frames still have inverted elements after repair: %s", len(failed), ", ".join(failed[:10]))
+        log.error(
+            "%d poses/frames miss the gate's bounds (inverted elements, or needles below the altitude "
+            "or dihedral bound): %s",
+            len(failed),
+            ", ".join(failed[:10]),
+        )
         if args.strict:
             return 2
     return 0
+
+
+def _missed(q, settings) -> str:
+    """What a frame's quality misses of the gate's hard bounds ('' when nothing): inverted
+    elements, the smallest altitude and dihedral below the needle bounds."""
+    out = []
+    if q.n_inverted:
+        out.append(f"{q.n_inverted} inverted")
+    if q.min_altitude_mm < settings.needle_altitude_mm:
+        out.append(f"altitude {q.min_altitude_mm:.3f} < {settings.needle_altitude_mm:g} mm")
+    if q.min_dihedral_deg < settings.needle_dihedral_deg:
+        out.append(f"dihedral {q.min_dihedral_deg:.2f} < {settings.needle_dihedral_deg:g} deg")
+    return ", ".join(out)
 
 
 def _driver_record(rep) -> dict:
@@ -310,7 +328,11 @@ def add_parser(sub) -> None:
     p.add_argument("--k", action="store_true", help="also write each pose as an LS-DYNA deck (POSE.k)")
     p.add_argument("--split", action="store_true", help="with --k: the Parts/Elements/Nodes layout in POSE/")
     p.add_argument("--no-png", action="store_true", help="no picture of each pose")
-    p.add_argument("--strict", action="store_true", help="exit non-zero when a frame keeps inverted elements")
+    p.add_argument(
+        "--strict",
+        action="store_true",
+        help="exit non-zero when a frame keeps inverted elements or needles (altitude < 0.3 mm, dihedral < 2 deg)",
+    )
     p.add_argument(
         "--strict-ranges", action="store_true", help="refuse motions outside the coordinate ranges instead of clamping"
     )

@@ -350,9 +350,10 @@ class Gate:
                 self.model.node_elements,
                 free,
                 reach,
-                min_altitude_mm=aim * s.needle_altitude_mm,
-                min_dihedral_deg=aim * s.needle_dihedral_deg,
+                min_altitude_mm=s.needle_altitude_mm,
+                min_dihedral_deg=s.needle_dihedral_deg,
                 elements=frame.shapes.changed,
+                aim=aim,
             )
             return lifted.nodes_mm, ()
 
