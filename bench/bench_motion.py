@@ -69,7 +69,10 @@ def main() -> None:
         f"{max(r['inverted_before_repair'] for r in records)}); SJ < 0.2: "
         f"{100 * max(r['share_sj_below_threshold'] for r in records):.2f} % at most; "
         f"soft nodes in bone: max {max(r['soft_nodes_inside_bone'] for r in records)}; "
-        f"skin moved by the repair: max {max(r['skin_repair_mm'] for r in records):.1f} mm"
+        f"skin moved by the repair: max {max(r['skin_repair_mm'] for r in records):.1f} mm; "
+        f"smallest altitude {min(r['min_altitude_mm'] for r in records):.3f} mm, dihedral "
+        f"{min(r['min_dihedral_deg'] for r in records):.2f} deg, time step "
+        f"{min(r['time_step_us'] for r in records):.3f} us"
     )
     print(f"outputs {size_mb:.0f} MB")
 

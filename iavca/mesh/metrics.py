@@ -208,6 +208,14 @@ def altitudes(nodes: np.ndarray, tets: np.ndarray, which: np.ndarray | None = No
 
 def needle_elements(nodes: np.ndarray, tets: np.ndarray, min_altitude: float, min_dihedral_rad: float) -> np.ndarray:
     """(K,) indices of the elements whose smallest altitude (units of ``nodes``) or smallest
-    dihedral angle (radians) is below the bound: what limits an explicit solver's time step."""
-    small_angle = min_max_dihedral(nodes, tets)[0] < min_dihedral_rad
-    return np.flatnonzero((altitudes(nodes, tets) < min_altitude) | small_angle)
+    dihedral angle (radians) is below the bound: what limits an explicit solver's time step.
+    The dihedrals are measured only where the scaled Jacobian allows one below the bound (it is
+    at most sqrt(2) times the sine of the smallest dihedral, see
+    :meth:`iavca.repositioning.pose_quality.PoseAssessor`): a few elements of a mesh."""
+    small = altitudes(nodes, tets) < min_altitude
+    maybe = np.flatnonzero(
+        scaled_jacobians(nodes, tets) <= np.sqrt(2.0) * np.sin(min(min_dihedral_rad, np.pi / 2)) + 1e-9
+    )
+    if maybe.size:
+        small[maybe[min_max_dihedral(nodes, tets, maybe)[0] < min_dihedral_rad]] = True
+    return np.flatnonzero(small)

@@ -329,9 +329,9 @@ class Gate:
         return self.holding_pushed(smooth, frame, "the smoothing pass")
 
     def lift_needles(self, frame: Frame) -> StepResult:
-        """The frame's needle elements (below ``needle_altitude_mm`` or ``needle_dihedral_deg``
-        raised by ``needle_aim_margin``, among the elements the pose changed) lifted by
-        relocating their soft-tissue nodes one at a time
+        """When an element the pose changed is below ``needle_altitude_mm`` or
+        ``needle_dihedral_deg``, the elements below those bounds raised by ``needle_aim_margin``
+        lifted by relocating their soft-tissue nodes one at a time
         (:func:`~iavca.mesh.relocate.relocate_needles`: no element inverts or ends worse than
         its star's worst), each within ``needle_move_mm``; :meth:`holding_pushed`. Not kept
         when there is none."""
@@ -352,14 +352,22 @@ class Gate:
                 reach,
                 min_altitude_mm=s.needle_altitude_mm,
                 min_dihedral_deg=s.needle_dihedral_deg,
-                elements=frame.shapes.changed,
+                elements=aimed,
                 aim=aim,
             )
             return lifted.nodes_mm, ()
 
-        changed = frame.shapes.changed
-        bounds = (aim * s.needle_altitude_mm, np.radians(aim * s.needle_dihedral_deg))
-        if not needle_elements(frame.nodes_mm, self.model.tets[changed], *bounds).size:
+        changed, tets = frame.shapes.changed, self.model.tets
+        # below the aim: what the relocation works on (a move keeps every other element above
+        # the bounds, so nothing else needs looking at); run only if one is below the bounds
+        aimed = changed[
+            needle_elements(
+                frame.nodes_mm, tets[changed], aim * s.needle_altitude_mm, np.radians(aim * s.needle_dihedral_deg)
+            )
+        ]
+        if not needle_elements(
+            frame.nodes_mm, tets[aimed], s.needle_altitude_mm, np.radians(s.needle_dihedral_deg)
+        ).size:
             return StepResult(frame, False)
         result = self.holding_pushed(lift, frame, "the needle relocation")
         log.info("needle relocation: %.2f s", time.perf_counter() - start)
