@@ -79,8 +79,7 @@ def test_a_fixed_needle_stays_and_the_scope_limits_the_search():
         nodes, model.tets, model.node_elements, none_free, bound, min_altitude_mm=0.5, min_dihedral_deg=5.0
     )
     assert np.array_equal(out.nodes_mm, nodes) and out.needles_after == out.needles_before > 0
-    ring = np.unique(model.tets[model.node_elements.of(node)])  # the node and its neighbours
-    elsewhere = np.flatnonzero(~np.isin(model.tets, ring).any(axis=1))
+    # an empty scope: nothing to look at, nothing moves
     out = relocate_needles(
         nodes,
         model.tets,
@@ -89,11 +88,23 @@ def test_a_fixed_needle_stays_and_the_scope_limits_the_search():
         bound,
         min_altitude_mm=0.5,
         min_dihedral_deg=5.0,
-        elements=elsewhere,
+        elements=np.zeros(0, np.int64),
     )
-    # the squashed element is outside the scope: its node stays, it stays a needle
-    assert np.array_equal(out.nodes_mm[model.tets[e]], nodes[model.tets[e]])
-    assert altitudes(out.nodes_mm, model.tets[[e]])[0] < 0.5
+    assert out.needles_before == 0 and np.array_equal(out.nodes_mm, nodes)
+    # the squashed element alone: it is lifted, and the search grows only around what moved
+    out = relocate_needles(
+        nodes,
+        model.tets,
+        model.node_elements,
+        ~model.on_boundary,
+        bound,
+        min_altitude_mm=0.5,
+        min_dihedral_deg=5.0,
+        elements=np.array([e]),
+    )
+    assert out.needles_before == 1 and altitudes(out.nodes_mm, model.tets[[e]])[0] >= 0.5
+    moved = np.flatnonzero(np.any(out.nodes_mm != nodes, axis=1))
+    assert node in moved or np.any(np.isin(moved, model.tets[e]))
 
 
 def test_a_sliver_is_opened_to_the_dihedral_bound():

@@ -113,9 +113,9 @@ def relocate_needles(
     :param rounds: passes over the nodes of the elements still below the bounds.
     :param aim: the bounds the nodes are moved for are ``aim`` times the given ones (>= 1): an
         element that met the aim may fall back to the bounds, never below.
-    :param elements: (K,) the elements to look for needles in (default all; a posed frame's
-        changed elements: the others keep their rest shape). A move never makes a new needle
-        in the star it judges, so none appears elsewhere.
+    :param elements: (K,) the elements to look for needles in (default all; e.g. a posed
+        frame's elements below the aim), grown by the elements around every node moved: only
+        they change.
     """
     nodes = np.array(nodes_mm, dtype=np.float64)
     origin = nodes.copy() if origin_mm is None else np.asarray(origin_mm, dtype=np.float64)
@@ -123,7 +123,7 @@ def relocate_needles(
     a0, d0 = float(aim * min_altitude_mm), float(np.radians(aim * min_dihedral_deg))
     scope = np.arange(len(tets)) if elements is None else np.asarray(elements, dtype=np.int64)
 
-    def needles() -> np.ndarray:
+    def needles() -> np.ndarray:  # the scope grows by the stars of the nodes moved (only they change)
         return scope[needle_elements(nodes, tets[scope], a0, d0)]
 
     before = needles()
@@ -160,6 +160,8 @@ def relocate_needles(
                 nodes[v] = trials[pick]
                 moved.add(int(v))
                 changed = True
+                if elements is not None:
+                    scope = np.union1d(scope, node_elements.of(v))
         left = needles()
         if not left.size or not changed:
             break
