@@ -79,29 +79,22 @@ def test_a_fixed_needle_stays_and_the_scope_limits_the_search():
         nodes, model.tets, model.node_elements, none_free, bound, min_altitude_mm=0.5, min_dihedral_deg=5.0
     )
     assert np.array_equal(out.nodes_mm, nodes) and out.needles_after == out.needles_before > 0
-    # an empty scope: nothing to look at, nothing moves
-    out = relocate_needles(
-        nodes,
-        model.tets,
-        model.node_elements,
-        ~model.on_boundary,
-        bound,
-        min_altitude_mm=0.5,
-        min_dihedral_deg=5.0,
-        elements=np.zeros(0, np.int64),
-    )
+
+    def within(scope: np.ndarray):
+        return relocate_needles(
+            nodes,
+            model.tets,
+            model.node_elements,
+            ~model.on_boundary,
+            bound,
+            min_altitude_mm=0.5,
+            min_dihedral_deg=5.0,
+            elements=scope,
+        )
+
+    out = within(np.zeros(0, np.int64))  # an empty scope: nothing to look at, nothing moves
     assert out.needles_before == 0 and np.array_equal(out.nodes_mm, nodes)
-    # the squashed element alone: it is lifted, and the search grows only around what moved
-    out = relocate_needles(
-        nodes,
-        model.tets,
-        model.node_elements,
-        ~model.on_boundary,
-        bound,
-        min_altitude_mm=0.5,
-        min_dihedral_deg=5.0,
-        elements=np.array([e]),
-    )
+    out = within(np.array([e]))  # the squashed element alone: lifted, the search grows around what moved
     assert out.needles_before == 1 and altitudes(out.nodes_mm, model.tets[[e]])[0] >= 0.5
     moved = np.flatnonzero(np.any(out.nodes_mm != nodes, axis=1))
     assert node in moved or np.any(np.isin(moved, model.tets[e]))
