@@ -121,7 +121,6 @@ def main() -> None:
             ref_t, *tmpl = template_values(rep, user, [("reference", reference), *frames], map_name)
             user_ref = user.forward_kinematics(reference)
             tmpl_ref = rep.skeleton.forward_kinematics(ref_t.values)
-            centres = dict(zip(rep.mapper.segments, rep.mapper.rest_proximal_mm, strict=True))
             osim_deg = {p.body: 0.0 for p in drv.pairs}
             tmpl_deg = {p.body: 0.0 for p in drv.pairs}
             centre_mm = {p.body: 0.0 for p in drv.pairs}
@@ -130,7 +129,7 @@ def main() -> None:
             for (what, values), resolved in zip(frames, tmpl, strict=True):
                 pose = drv.drive(values)
                 nodes = rep.deformer.deform(pose.transforms)  # bone nodes: the gate never moves them
-                fid = measure(driven.bone_fits, drv, pose, nodes, centres)
+                fid = measure(driven.bone_fits, drv, pose, nodes)
                 user_now = user.forward_kinematics(values)
                 tmpl_now = rep.skeleton.forward_kinematics(resolved.values)
                 worst_t = 0.0

@@ -171,10 +171,11 @@ def _lift_needles(
         nodes, left = done.nodes_mm, after
         if not left.size:
             break
-    if left.size:  # what the untangler leaves, each free node moved to lift its star's worst
+    remaining = left.size
+    if remaining:  # what the untangler leaves, each free node moved to lift its star's worst
         still = np.zeros(model.n_nodes, bool)
         still[std.joint_nodes] = True  # inner bone nodes may move here: the bone's surface keeps its place
-        nodes = relocate_needles(
+        relocated = relocate_needles(
             nodes,
             model.tets,
             model.node_elements,
@@ -182,9 +183,9 @@ def _lift_needles(
             np.minimum(bound, NEEDLE_RELOCATE_MM),
             min_altitude_mm=NEEDLE_ALTITUDE_MM,
             min_dihedral_deg=NEEDLE_DIHEDRAL_DEG,
-        ).nodes_mm
-        left = needle_elements(nodes, model.tets, NEEDLE_ALTITUDE_MM, bound_rad)
-    log.info("needle elements (altitude, dihedral): %d -> %d", needles.size, left.size)
+        )
+        nodes, remaining = relocated.nodes_mm, relocated.needles_after
+    log.info("needle elements (altitude, dihedral): %d -> %d", needles.size, remaining)
     return nodes
 
 

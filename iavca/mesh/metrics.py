@@ -125,9 +125,11 @@ def dihedral_angles(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
     return _dihedrals_from_corners(corners(nodes, tets))
 
 
-def _dihedrals_from_corners(p: np.ndarray) -> np.ndarray:
+def _dihedrals_from_corners(p: np.ndarray, *, with_face_squares: bool = False):
     """(M, 6) dihedral angles from (4, M, 3) corners, computed per component (structure of
-    arrays: 3 x 3 algebra on (M,) vectors is what numpy does fastest)."""
+    arrays: 3 x 3 algebra on (M,) vectors is what numpy does fastest); with
+    ``with_face_squares`` also the (4, M) squared doubled areas of the faces opposite each
+    corner (the normals' squared lengths)."""
     x = [[p[k][:, i] for i in range(3)] for k in range(4)]  # x[corner][axis] (M,)
 
     def sub(a: int, b: int) -> list[np.ndarray]:
@@ -151,22 +153,17 @@ def _dihedrals_from_corners(p: np.ndarray) -> np.ndarray:
         angle = np.pi - np.arctan2(np.sqrt(c[0] ** 2 + c[1] ** 2 + c[2] ** 2), a[0] * b[0] + a[1] * b[1] + a[2] * b[2])
         angle[(square[i] == 0) | (square[j] == 0)] = np.nan
         out[:, edge] = angle
-    return out
+    return (out, np.array(square)) if with_face_squares else out
 
 
 def corner_measures(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """((M,) smallest altitude, (M,) smallest dihedral (rad), (M,) scaled Jacobian) of tets
     given by their corners ``p`` (4, M, 3); the altitude is signed (negative when inverted)."""
     volume, sj = _sj_from_corners(p, with_volumes=True)
-    ab, ac, ad = p[1] - p[0], p[2] - p[0], p[3] - p[0]
-    bc, bd = p[2] - p[1], p[3] - p[1]
-    area2 = np.maximum.reduce(
-        [_sq(np.cross(bc, bd)), _sq(np.cross(ac, ad)), _sq(np.cross(ab, ad)), _sq(np.cross(ab, ac))]
-    )
-    largest = np.sqrt(area2)  # twice the largest face area
+    angles, squares = _dihedrals_from_corners(p, with_face_squares=True)
+    largest = np.sqrt(squares.max(axis=0))  # twice the largest face area
     altitude = np.where(largest > 0, 6.0 * volume / np.where(largest > 0, largest, 1.0), 0.0)  # 3 V / area
-    dihedral = np.nan_to_num(_dihedrals_from_corners(p), nan=0.0).min(axis=1)
-    return altitude, dihedral, sj
+    return altitude, np.nan_to_num(angles, nan=0.0).min(axis=1), sj
 
 
 def min_max_dihedral(

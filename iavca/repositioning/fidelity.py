@@ -88,12 +88,10 @@ class BoneFits:
         return rot, trans
 
 
-def measure(
-    fits: BoneFits, driver, driven, nodes_mm: np.ndarray, rest_centres_mm: Mapping[str, np.ndarray]
-) -> Fidelity:
+def measure(fits: BoneFits, driver, driven, nodes_mm: np.ndarray) -> Fidelity:
     """:class:`Fidelity` of a posed mesh ``nodes_mm`` (N, 3) against ``driven`` (the
-    :class:`~iavca.skeleton.drive.DrivenPose` that ``driver`` made for it);
-    ``rest_centres_mm``: avatar segment -> its own joint centre at rest (mm)."""
+    :class:`~iavca.skeleton.drive.DrivenPose` that ``driver``, a
+    :class:`~iavca.skeleton.drive.UserDriver`, made for it)."""
     rot, trans = fits.motions(nodes_mm)
     index = {s: k for k, s in enumerate(fits.segments)}
     errors, distances = {}, {}
@@ -102,7 +100,7 @@ def measure(
         parent = np.eye(3) if pair.parent is None else rot[index[pair.parent]]
         errors[pair.body] = float(np.degrees(Rotation.from_matrix(driven.expected[k].T @ parent.T @ child).magnitude()))
         at = index[pair.at]
-        centre = rot[at] @ rest_centres_mm[pair.at] + trans[at]
+        centre = rot[at] @ driver.rest_centres_mm[pair.at] + trans[at]
         distances[pair.body] = float(np.linalg.norm(centre - driven.user_centres_mm[k]))
     worst = max(errors, key=errors.get)
     far = max(distances, key=distances.get)

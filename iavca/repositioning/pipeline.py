@@ -110,7 +110,7 @@ class Repositioner:
         from ..skeleton.model import Skeleton
 
         user = osim if isinstance(osim, Skeleton) else Skeleton(osim)
-        driver = _user_driver(user, body_map, self.mapper, self.driver_template, self.parts.segmentation.segments)
+        driver = _user_driver(user, body_map, self.mapper, self.driver.template, self.parts.segmentation.segments)
         return replace(
             self,
             skeleton=user,
@@ -118,11 +118,6 @@ class Repositioner:
             driver=driver,
             bone_fits=self.bone_fits or BoneFits.fit(self.model.nodes_mm, self.parts.segmentation),
         )
-
-    @property
-    def driver_template(self):
-        """The template skeleton scaled to the avatar (whatever drives it now)."""
-        return self.driver.template if self.user_model else self.driver.skeleton
 
     @property
     def user_model(self) -> bool:
@@ -177,10 +172,7 @@ class Repositioner:
         quality = self.assessor.assess(nodes, transforms, shapes=frame.shapes, overlap=improve)
         if quality.n_inverted:
             log.warning("%s: %d inverted elements remain after repair", name or "frame", quality.n_inverted)
-        fidelity = None
-        if self.bone_fits is not None:
-            centres = dict(zip(self.mapper.segments, self.mapper.rest_proximal_mm, strict=True))
-            fidelity = measure(self.bone_fits, self.driver, driven, nodes, centres)
+        fidelity = None if self.bone_fits is None else measure(self.bone_fits, self.driver, driven, nodes)
         return FrameResult(
             name, nodes, quality, inverted, time.perf_counter() - start, skin_moved, moves, smoothed, zones, fidelity
         )
@@ -389,7 +381,7 @@ def _user_driver(user, body_map, mapper: PoseMapper, template, compared):
     """A :class:`~iavca.skeleton.drive.UserDriver` for a user's model, with its body map named
     or detected, reporting on the ``compared`` segments; a model no shipped map explains is
     refused, naming its unexplained bodies."""
-    from ..skeleton.bodymap import BodyMapError, detect_body_map, load_body_map, unexplained_bodies
+    from ..skeleton.bodymap import BodyMapError, detect_body_map, load_body_map, shipped_body_maps, unexplained_bodies
     from ..skeleton.drive import UserDriver
 
     if body_map is not None:
@@ -399,20 +391,15 @@ def _user_driver(user, body_map, mapper: PoseMapper, template, compared):
         if chosen is None:
             left, closest = unexplained_bodies(user.bodies)
             hint = f"closest shipped map: {closest.name} ({closest.source})" if closest else "no shipped map is close"
+            shipped = ", ".join(sorted(shipped_body_maps()))
             raise BodyMapError(
-                f"no body map for this model: no shipped map ({', '.join(_shipped_names())}) explains its bodies "
+                f"no body map for this model: no shipped map ({shipped}) explains its bodies "
                 f"{', '.join(left)}; {hint}. Write a body map for it (docs/skeleton.md, 'Your own OpenSim model') "
                 "and pass it with --map FILE.toml",
                 path=user.path,
             )
     log.info("%s drives the avatar through the body map %s (%s)", user.path.name, chosen.name, chosen.source)
     return UserDriver.fit(user, chosen, mapper, template, compared)
-
-
-def _shipped_names() -> list[str]:
-    from ..skeleton.bodymap import shipped_body_maps
-
-    return sorted(shipped_body_maps())
 
 
 def reposition(

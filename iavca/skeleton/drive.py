@@ -83,6 +83,7 @@ class TemplateDriver:
 
     def __init__(self, skeleton, mapper: PoseMapper) -> None:
         self.skeleton = skeleton
+        self.template = skeleton  # what a user's model would be registered to
         self.mapper = mapper
         self.pairs: tuple[Pair, ...] = ()
 
@@ -112,8 +113,10 @@ class UserDriver:
     """A user's OpenSim model driving the avatar's segments (see the module docstring).
 
     Use :meth:`fit`; attributes: ``skeleton`` (the user's :class:`~iavca.skeleton.model.Skeleton`),
-    ``body_map``, ``registration``, ``pairs`` (what :meth:`drive` reports on) and ``held`` (avatar
-    segments no user body drives: they keep their rest posture relative to their parent).
+    ``template`` (the scaled template it is registered to), ``body_map``, ``registration``,
+    ``pairs`` (what :meth:`drive` reports on), ``rest_centres_mm`` (avatar segment -> its own
+    joint centre at rest, mm) and ``held`` (avatar segments no user body drives: they keep their
+    rest posture relative to their parent).
     """
 
     def __init__(self, skeleton, body_map: BodyMap, mapper: PoseMapper, template, compared=None) -> None:
@@ -124,11 +127,14 @@ class UserDriver:
         self._rot = mapper.frame.rotation
         self._to_mm = mapper.frame.scale
         self._centres_mm = np.asarray(mapper.rest_proximal_mm)
+        self.rest_centres_mm = dict(zip(self.segments, self._centres_mm, strict=True))
+        self._index = {s: i for i, s in enumerate(self.segments)}
         self._parent_joint = {child: j for j, child in template.joint_child.items()}
         parents = {s: template.joint_parent[self._parent_joint[s]] for s in self.segments}
         self._avatar_parent = {s: (None if p == "ground" else p) for s, p in parents.items()}
         user_parent = {child: skeleton.joint_parent[j] for j, child in skeleton.joint_child.items()}
         self._user_joint = {child: j for j, child in skeleton.joint_child.items()}  # body -> its parent joint
+        self._joint_index = {j: k for k, j in enumerate(skeleton.joints)}
         self._user_parent = user_parent
         self._check(body_map, user_parent)
         self._order = _parents_first(self.segments, self._avatar_parent)
@@ -264,7 +270,6 @@ class UserDriver:
         low = np.array([sk.coordinates[n].range[0] for n in free])
         high = np.array([sk.coordinates[n].range[1] for n in free])
         x0 = np.clip([default[n] for n in free], low, high)
-        joint_index = {j: k for k, j in enumerate(sk.joints)}
 
         def values(x):
             v = dict(default)
@@ -273,28 +278,20 @@ class UserDriver:
 
         def residuals(x):
             poses = sk.forward_kinematics(values(x))
-            res = []
-            for _, prox, dist, axis in targets:
-                a = poses.joint_centres_m[joint_index[self._user_joint[dist]]]
-                b = poses.joint_centres_m[joint_index[self._user_joint[prox]]]
-                u = self._rot @ (a - b)
-                res.append(u / np.linalg.norm(u) - axis)
+            res = [self._axis(poses, prox, dist) - axis for _, prox, dist, axis in targets]
             res.append(REGISTRATION_PULL * (x - x0))
             return np.concatenate(res)
 
         fit = least_squares(residuals, x0, bounds=(low - 1e-12, high + 1e-12), method="trf", xtol=1e-12, ftol=1e-12)
         reference = dict(values(fit.x))
         poses = sk.forward_kinematics(reference)
-        errors = {}
-        for seg, prox, dist, axis in targets:
-            u = self._rot @ (
-                poses.joint_centres_m[joint_index[self._user_joint[dist]]]
-                - poses.joint_centres_m[joint_index[self._user_joint[prox]]]
-            )
-            errors[seg] = float(np.degrees(np.arccos(np.clip(u @ axis / np.linalg.norm(u), -1.0, 1.0))))
-        self._ref = _Reference(poses, {b: k for k, b in enumerate(sk.bodies)}, joint_index)
+        errors = {
+            seg: float(np.degrees(np.arccos(np.clip(self._axis(poses, prox, dist) @ axis, -1.0, 1.0))))
+            for seg, prox, dist, axis in targets
+        }
+        self._ref = _Reference(poses, {b: k for k, b in enumerate(sk.bodies)})
         # scale and offset overlaying the user's joint centres on the avatar's (rotation fixed)
-        avatar = np.array([self._centres_mm[self.segments.index(p.at)] for p in self.pairs])
+        avatar = np.array([self.rest_centres_mm[p.at] for p in self.pairs])
         user = np.array([self._rot @ self._user_centre(poses, p.body) * self._to_mm for p in self.pairs])
         ca, cu = avatar.mean(axis=0), user.mean(axis=0)
         scale = float(np.sum((avatar - ca) * (user - cu)) / np.sum((user - cu) ** 2))
@@ -317,7 +314,13 @@ class UserDriver:
         )
 
     def _user_centre(self, poses, body: str) -> np.ndarray:
-        return poses.joint_centres_m[self._ref.joint_index[self._user_joint[body]]]
+        """(3,) m: the centre of ``body``'s joint to its parent in the user's ``poses``."""
+        return poses.joint_centres_m[self._joint_index[self._user_joint[body]]]
+
+    def _axis(self, poses, prox: str, dist: str) -> np.ndarray:
+        """(3,) unit, avatar frame: from ``prox``'s joint centre to ``dist``'s in ``poses``."""
+        u = self._rot @ (self._user_centre(poses, dist) - self._user_centre(poses, prox))
+        return u / np.linalg.norm(u)
 
     # ---------------------------------------------------------------- driving
     def drive(self, values_si: Mapping[str, float]) -> DrivenPose:
@@ -327,32 +330,44 @@ class UserDriver:
         ref, reg, a = self._ref, self.registration, self._rot
         k_mm = reg.scale * self._to_mm
 
-        def rotations(name):
+        def placed(name):
+            """A user body's (rotation there, rotation now, origin there m, origin now m), there
+            being the registered pose."""
             if name == "ground":
                 return np.eye(3), np.eye(3), np.zeros(3), np.zeros(3)
             k = ref.body[name]
             return ref.poses.rotations[k], poses.rotations[k], ref.poses.translations_m[k], poses.translations_m[k]
 
+        def change(body, parent):
+            """``body``'s change relative to ``parent`` since the registered pose, in the
+            parent's frame there, and the parent's rotation there."""
+            b0, b1, _, _ = placed(body)
+            p0, p1, _, _ = placed(parent)
+            return p1.T @ b1 @ b0.T @ p0, p0
+
+        def in_avatar(c, p0):  # a change in a parent's frame at the registered pose -> avatar frame
+            return a @ p0 @ c @ p0.T @ a.T
+
         n = len(self.segments)
         rot = np.empty((n, 3, 3))
         trans = np.empty((n, 3))
-        index = {s: i for i, s in enumerate(self.segments)}
         chain_parts: dict[str, list[np.ndarray]] = {}
         for seg in self._order:
-            i = index[seg]
+            i = self._index[seg]
             parent = self._avatar_parent[seg]
             c = self._centres_mm[i]
             delta = np.zeros(3)
             if seg in self.body_map.segments:
                 body = self.body_map.segments[seg]
-                b0, b1, _, _ = rotations(body)
-                p0, p1, po0, po1 = rotations(self._user_parent[body])
-                g = a @ p0 @ p1.T @ b1 @ b0.T @ a.T
+                g = in_avatar(*change(body, self._user_parent[body]))
+                p0, p1, po0, po1 = placed(self._user_parent[body])
                 local0 = p0.T @ (self._user_centre(ref.poses, body) - po0)
                 local1 = p1.T @ (self._user_centre(poses, body) - po1)
                 delta = k_mm * (a @ p0 @ (local1 - local0))
             elif seg in self._chain_of:
-                g = self._chain_step(seg, rotations, chain_parts)
+                shared, _ = self._chain_of[seg]
+                whole, p0 = change(shared.body, self._user_parent[shared.body])
+                g = in_avatar(self._chain_step(seg, whole, chain_parts), p0)
             else:
                 g = np.eye(3)
             if parent is None:
@@ -362,37 +377,32 @@ class UserDriver:
                 )
                 posed_c = c + k_mm * (a @ root)
             else:
-                pr, pt = rot[index[parent]], trans[index[parent]]
+                pr, pt = rot[self._index[parent]], trans[self._index[parent]]
                 r = pr @ g
                 posed_c = pr @ (c + delta) + pt
             rot[i] = r
             trans[i] = posed_c - r @ c
-        expected = []
-        for p in self.pairs:  # the body's change relative to the parent body, as the model says
-            b0, b1, _, _ = rotations(p.body)
-            p0, p1, _, _ = rotations(p.parent_body)
-            expected.append(a @ p0 @ p1.T @ b1 @ b0.T @ a.T)
-        pairs_expected = np.array(expected)
+        # the body's change relative to the parent body, as the model says
+        expected = np.array([in_avatar(*change(p.body, p.parent_body)) for p in self.pairs])
         centres = np.array([a @ self._user_centre(poses, p.body) * k_mm + reg.offset_mm for p in self.pairs])
-        return DrivenPose(SegmentTransforms(self.segments, rot, trans), pairs_expected, centres)
+        return DrivenPose(SegmentTransforms(self.segments, rot, trans), expected, centres)
 
-    def _chain_step(self, seg: str, rotations, parts: dict[str, list[np.ndarray]]) -> np.ndarray:
-        """This chain segment's rotation relative to the previous one (avatar frame)."""
+    def _chain_step(self, seg: str, change: np.ndarray, parts: dict[str, list[np.ndarray]]) -> np.ndarray:
+        """This chain segment's rotation relative to the previous one, in the shared body's
+        parent frame at the registered pose; ``change``: the shared body's change relative to
+        its parent there (``parts`` collects the steps taken so far, per shared body)."""
         shared, level = self._chain_of[seg]
-        b0, b1, _, _ = rotations(shared.body)
-        p0, p1, _, _ = rotations(self._user_parent[shared.body])
-        change = p1.T @ b1 @ b0.T @ p0  # the body's change relative to its parent, in the parent's frame
         if level == 0:
             parts[shared.body] = []
         done = parts[shared.body]
         if level < len(shared.segments) - 1:
-            step = Rotation.from_rotvec(np.asarray(shared.shares[level]) * Rotation.from_matrix(change).as_rotvec())
-            d = step.as_matrix()
+            d = Rotation.from_rotvec(
+                np.asarray(shared.shares[level]) * Rotation.from_matrix(change).as_rotvec()
+            ).as_matrix()
         else:  # the remainder: the chain's product is the body's change exactly
             d = _product(done).T @ change
         done.append(d)
-        a = self._rot
-        return a @ p0 @ d @ p0.T @ a.T
+        return d
 
 
 def _product(parts: list[np.ndarray]) -> np.ndarray:
@@ -405,11 +415,11 @@ def _product(parts: list[np.ndarray]) -> np.ndarray:
 
 @dataclass(frozen=True, eq=False)
 class _Reference:
-    """The user's model at the registered pose, and its name lookups."""
+    """The user's model at the registered pose (:class:`~iavca.skeleton.model.BodyPoses`), and
+    body name -> index."""
 
     poses: object
     body: Mapping[str, int]
-    joint_index: Mapping[str, int]
 
 
 def _parents_first(segments, parent: Mapping[str, str | None]) -> list[str]:
