@@ -220,6 +220,12 @@ def test_a_pose_ends_with_a_bounded_smoothing_pass(tmp_path):
     plain = rep.pose(frames[0].values, "sitting")
     finished = rep.pose(frames[0].values, "sitting", improve=True)
     assert plain.smoothed_nodes == 0 < finished.smoothed_nodes and plain.volume_zones == () and finished.volume_zones
+    # the steps' seconds: the finishing pass's only where it ran, and they add up to the pose's
+    assert set(plain.step_seconds) == {"deform", "repair", "needles", "assess"}
+    assert set(finished.step_seconds) == {*plain.step_seconds, "relax", "optimize", "volume", "smooth"}
+    for result in (plain, finished):
+        assert min(result.step_seconds.values()) >= 0.0
+        assert sum(result.step_seconds.values()) == pytest.approx(result.seconds, rel=0.05, abs=0.05)
     assert finished.quality.share_sj_below_threshold < plain.quality.share_sj_below_threshold - 0.003
     assert abs(finished.quality.soft_volume_change) < abs(plain.quality.soft_volume_change)
     assert finished.quality.n_inverted == 0 and finished.quality.soft_nodes_inside_bone == 0

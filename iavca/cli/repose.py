@@ -181,6 +181,7 @@ def _repose(args: argparse.Namespace, out: Path, start: float) -> int:
                     "time_s": times[k],
                     "inverted_before_repair": fr.inverted_before_repair,
                     "seconds": fr.seconds,
+                    "step_seconds": dict(fr.step_seconds),
                     "skin_repair_mm": fr.skin_repair_mm,
                     "smoothed_nodes": fr.smoothed_nodes,
                     "volume_bulge_mm": fr.bulge_mm,

@@ -1,8 +1,9 @@
 """What the quality gate's steps pass each other: a posed :class:`Frame`, and a step's
-:class:`StepResult`."""
+:class:`StepResult`; :class:`Laps` times them."""
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -36,3 +37,22 @@ class StepResult:
     frame: Frame
     kept: bool
     zones: tuple[ZoneChange, ...] = ()
+
+
+class Laps:
+    """Seconds per named step, each from the end of the step before (or from :meth:`restart`):
+    ``laps("relax")`` after the relaxation, ``laps.seconds`` the record."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+        self.restart()
+
+    def restart(self) -> None:
+        """The next step starts now."""
+        self._clock = time.perf_counter()
+
+    def __call__(self, step: str) -> None:
+        """``step`` ended now."""
+        now = time.perf_counter()
+        self.seconds[step] = now - self._clock
+        self._clock = now

@@ -37,7 +37,7 @@ from ..mesh.model import FEModel
 from ..mesh.quality import scaled_jacobians
 from ..mesh.relocate import relocate_needles
 from ..mesh.smoothing import mean_edge_lengths
-from .frame import Frame, StepResult
+from .frame import Frame, Laps, StepResult
 from .pose_quality import RIGID_TOL_MM, PoseAssessor
 from .relaxation import InteriorRelaxer
 from .repair import improve_frame, optimize_frame, repair_frame, repair_thresholds, smoothing_interfaces
@@ -64,12 +64,14 @@ class RelaxTry:
 @dataclass(frozen=True, eq=False)
 class Finished:
     """A frame after the finishing pass: the frame, how many nodes the smoothing moved, what
-    the volume restoration did per region, and (N, 3) its offsets (mm; None when it did not run)."""
+    the volume restoration did per region, (N, 3) its offsets (mm; None when it did not run)
+    and the seconds each step took (``relax``, ``optimize``, ``volume``, ``smooth``)."""
 
     frame: Frame
     smoothed_nodes: int
     zones: tuple
     bulge_mm: np.ndarray | None
+    step_seconds: dict[str, float]
 
 
 @dataclass(frozen=True, eq=False)
@@ -183,17 +185,22 @@ class Gate:
     def finish(self, frame: Frame, restore_volume: bool = True) -> Finished:
         """``frame`` after the finishing pass: :meth:`relax`, :meth:`optimize`,
         :meth:`restore_volume` (unless not ``restore_volume``), then :meth:`smooth`."""
+        lap = Laps()
         frame = self.relax(frame).frame
+        lap("relax")
         frame = self.optimize(frame).frame
+        lap("optimize")
         zones, bulge = (), None
         if restore_volume:
             restored = self.restore_volume(frame)
             if restored.kept:
                 bulge = restored.frame.nodes_mm - frame.nodes_mm
                 frame, zones = restored.frame, restored.zones
+            lap("volume")
         smoothed = self.smooth(frame)
         moved = int(np.count_nonzero(np.any(smoothed.frame.nodes_mm != frame.nodes_mm, axis=1))) if smoothed.kept else 0
-        return Finished(smoothed.frame, moved, zones, bulge)
+        lap("smooth")
+        return Finished(smoothed.frame, moved, zones, bulge, lap.seconds)
 
     def relax(self, frame: Frame) -> StepResult:
         """The soft tissue relaxed (:mod:`iavca.repositioning.relaxation`, the skin of the

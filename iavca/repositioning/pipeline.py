@@ -22,7 +22,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Iterable, Iterator, Mapping
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -34,7 +34,7 @@ from ..errors import InputError
 from ..mesh.model import FEModel
 from ..skeleton.posemap import PoseMapper
 from .fidelity import BoneFits, Fidelity, measure
-from .frame import Frame
+from .frame import Frame, Laps
 from .gate import Gate
 from .pose_quality import PoseAssessor, PoseQuality
 from .settings import GateSettings
@@ -73,6 +73,9 @@ class FrameResult:
     volume_zones: tuple[ZoneChange, ...] = ()
     #: how closely the bones follow the user's OpenSim model (None when the template drives)
     fidelity: Fidelity | None = None
+    #: seconds per step of the frame: ``deform``, ``repair``, the finishing pass's ``relax``,
+    #: ``optimize``, ``volume`` and ``smooth`` (when they ran), ``needles``, ``assess``
+    step_seconds: Mapping[str, float] = field(default_factory=dict)
 
     @property
     def bulge_mm(self) -> float:
@@ -148,22 +151,28 @@ class Repositioner:
         (:mod:`iavca.mesh.overlap`, ``quality.skin_nodes_inside_body``; None for other frames).
         """
         start = time.perf_counter()
+        lap = Laps()
         driven = self.driver.drive(values_si)
         transforms = driven.transforms
         deformed = self.deformer.deform(transforms)
         frame = Frame(deformed, self.assessor.shapes(deformed, transforms), transforms)
         inverted = int(np.sum(frame.scaled_jacobians <= 0.0))
+        lap("deform")
         skin_moved, moves = 0.0, FrameResult.repair_moves
         if inverted and repair:
             nodes = self.gate.repair(frame, warm_start.repair_moves if warm_start is not None else None)
             moved = np.flatnonzero(np.any(nodes != deformed, axis=1))
             moves = (moved, nodes[moved] - deformed[moved])
             frame = Frame(nodes, self.assessor.moved(frame.shapes, nodes, transforms, moved), transforms)
+        lap("repair")
         smoothed, zones, bulge = 0, (), None
         if improve:
             finished = self.gate.finish(frame, restore_volume)
             frame, smoothed, zones, bulge = finished.frame, finished.smoothed_nodes, finished.zones, finished.bulge_mm
+            lap.seconds.update(finished.step_seconds)
+            lap.restart()
         frame = self.gate.lift_needles(frame).frame
+        lap("needles")
         nodes = frame.nodes_mm
         if nodes is not deformed:  # how far the gate moved a skin node from where it was meant to be
             skin = self.model.boundary_nodes
@@ -173,8 +182,19 @@ class Repositioner:
         if quality.n_inverted:
             log.warning("%s: %d inverted elements remain after repair", name or "frame", quality.n_inverted)
         fidelity = None if self.bone_fits is None else measure(self.bone_fits, self.driver, driven, nodes)
+        lap("assess")
         return FrameResult(
-            name, nodes, quality, inverted, time.perf_counter() - start, skin_moved, moves, smoothed, zones, fidelity
+            name,
+            nodes,
+            quality,
+            inverted,
+            time.perf_counter() - start,
+            skin_moved,
+            moves,
+            smoothed,
+            zones,
+            fidelity,
+            lap.seconds,
         )
 
     def poses(
