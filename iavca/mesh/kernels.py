@@ -759,3 +759,41 @@ def min_altitudes(
             cx, cy, cz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
             largest = max(largest, cx * cx + cy * cy + cz * cz)
         out[k] = volume6 / np.sqrt(largest) if largest > _TINY else 0.0
+
+
+@numba.njit(cache=True, nogil=True)
+def unit_lower_path_solve(
+    indptr: np.ndarray,
+    indices: np.ndarray,
+    data: np.ndarray,
+    parent: np.ndarray,
+    start: int,
+    work: np.ndarray,
+    path: np.ndarray,
+    values: np.ndarray,
+) -> int:  # pragma: no cover - compiled
+    """``L^-1 e_start`` for a unit lower-triangular Cholesky-type factor ``L`` (CSC ``indptr``,
+    ``indices``, ``data``; the diagonal may be stored), whose column ``j`` has its nonzeros
+    below the diagonal only in rows on the path from ``j`` to the root of its elimination tree
+    (``parent`` (F,), -1 at a root): the solution's nonzeros are that path. Writes the path
+    into ``path`` and the values into ``values`` (both at least as long as the path) and
+    returns its length; ``work`` (F,) must be zero and is left zero."""
+    k = 0
+    j = start
+    while j >= 0:
+        path[k] = j
+        k += 1
+        j = parent[j]
+    work[start] = 1.0
+    for p in range(k):
+        j = path[p]
+        xj = work[j]
+        if xj != 0.0:
+            for q in range(indptr[j], indptr[j + 1]):
+                r = indices[q]
+                if r > j:
+                    work[r] -= data[q] * xj
+    for p in range(k):
+        values[p] = work[path[p]]
+        work[path[p]] = 0.0
+    return k

@@ -30,10 +30,11 @@ alternation): each position solve becomes
     min_x  x^T K x / 2 - b^T x   subject to   n_c . x_(i_c) >= d_c  for each contact c,
 
 solved with the factor of ``K`` already at hand: ``Z = K^-1 E`` (``E`` the unit columns of the
-contact nodes, solved once per contact), the unconstrained solution ``y``; for the contacts
+contact nodes; only its rows at the contact nodes are needed, the block of ``K^-1`` there,
+:class:`iavca.mesh.factor.InverseBlock`), the unconstrained solution ``y``; for the contacts
 held on their planes (:meth:`_Contacts._constrained` finds which) the multipliers of the small
-system ``(Z_(i_c, i_c') n_c . n_c') lambda = n_c . y_(i_c) - d_c`` and ``x = y - sum_c
-Z_(:, i_c) lambda_c n_c^T``. A solve that still leaves nodes inside a bone takes them in and is
+system ``(Z_(i_c, i_c') n_c . n_c') lambda = n_c . y_(i_c) - d_c`` and ``x = y - K^-1 sum_c
+e_(i_c) lambda_c n_c^T`` (one solve). A solve that still leaves nodes inside a bone takes them in and is
 done again, ``CONTACT_ROUNDS`` times at most per alternation, and the alternations go on
 (``CONTACT_EXTRA_ITERATIONS`` at most) while new contacts appear.
 """
@@ -45,11 +46,11 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.linalg import SuperLU, splu
 
 from ..anatomy.weights import assemble_stiffness, barycentric_gradients
 from ..mesh import kernels
 from ..mesh.contact import Obstacles
+from ..mesh.factor import Factor, InverseBlock, spd_factor
 from ..mesh.model import FEModel
 
 log = logging.getLogger(__name__)
@@ -65,8 +66,8 @@ CONTACT_ROUNDS = 4
 #: Alternations beyond ``iterations`` while new contacts appear (a deep squat's contacts keep
 #: appearing for ten alternations or so).
 CONTACT_EXTRA_ITERATIONS = 5
-#: At most this many contacts (each keeps an (F,) column of ``K^-1``; F ~ 60k at standard
-#: resolution); nodes beyond are left to the pipeline's check.
+#: At most this many contacts (the block of ``K^-1`` they keep is C x C); nodes beyond are left
+#: to the pipeline's check.
 MAX_CONTACTS = 1000
 #: Rounds of the primal-dual active set deciding which contacts a solve holds on their planes.
 ACTIVE_SET_ROUNDS = 10
@@ -78,7 +79,8 @@ class InteriorRelaxer:
 
     ``tets`` (E, 4) the elements with a free node, ``grads`` (E, 4, 3) their rest barycentric
     gradients (1/mm), ``volumes`` (E,) their rest volumes (mm^3), ``free`` (F,) / ``fixed`` (C,)
-    node indices; ``factor`` the factored free-free block of the stiffness matrix, ``coupling``
+    node indices; ``factor`` the factored free-free block of the stiffness matrix
+    (:func:`iavca.mesh.factor.spd_factor`), ``coupling``
     its free-fixed block (F, C), ``scatter`` (N, 4E) adds each element corner's term to its node.
     """
 
@@ -87,7 +89,7 @@ class InteriorRelaxer:
     volumes: np.ndarray
     free: np.ndarray
     fixed: np.ndarray
-    factor: SuperLU
+    factor: Factor
     coupling: sp.csr_matrix
     scatter: sp.csr_matrix
 
@@ -101,7 +103,7 @@ class InteriorRelaxer:
         stiffness = assemble_stiffness(tets, grads, volumes, model.n_nodes)
         moving, staying = np.flatnonzero(free), np.flatnonzero(~free)
         rows = stiffness[moving]
-        factor = splu(rows[:, moving].tocsc(), permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
+        factor = spd_factor(rows[:, moving])
         scatter = sp.csr_matrix(
             (np.ones(tets.size), (tets.ravel(), np.arange(tets.size))), shape=(model.n_nodes, tets.size)
         )
@@ -139,14 +141,15 @@ class InteriorRelaxer:
 
 class _Contacts:
     """The growing active set of one contact relaxation (:meth:`InteriorRelaxer.relax`):
-    ``nodes`` (C,) the nodes in contact, ``columns`` (F, C) ``K^-1`` of their unit vectors."""
+    ``nodes`` (C,) the nodes in contact, ``inverse`` the block of ``K^-1`` at their rows
+    (:class:`iavca.mesh.factor.InverseBlock`)."""
 
     def __init__(self, relaxer: InteriorRelaxer, obstacles: Obstacles, start_mm: np.ndarray):
         self.relaxer, self.obstacles = relaxer, obstacles
         self.position = np.full(len(start_mm), -1, np.int64)  # node -> row among the free nodes
         self.position[relaxer.free] = np.arange(relaxer.free.size)
         self.nodes = np.zeros(0, np.int64)
-        self.columns = np.zeros((relaxer.free.size, 0))
+        self.inverse = InverseBlock(relaxer.factor)
 
     def solve(self, x: np.ndarray, unconstrained: np.ndarray) -> int:
         """Set the free nodes of ``x`` (N, 3; in place) to the position solve's solution
@@ -164,9 +167,7 @@ class _Contacts:
             if not inside.size or (not new.size and self.nodes.size >= MAX_CONTACTS):
                 break
             if new.size:
-                unit = np.zeros((self.relaxer.free.size, new.size))
-                unit[self.position[new], np.arange(new.size)] = 1.0
-                self.columns = np.hstack([self.columns, self.relaxer.factor.solve(unit)])
+                self.inverse.add(self.position[new])
                 self.nodes = np.concatenate([self.nodes, new])
                 added += new.size
             normals, offsets = self.obstacles.planes(x, self.nodes)
@@ -175,33 +176,36 @@ class _Contacts:
     def _constrained(self, unconstrained: np.ndarray, normals: np.ndarray, offsets: np.ndarray) -> np.ndarray:
         """(F, 3) the position solve's solution with no contact node on the inner side of its
         plane: the contacts held on their planes are found by a primal-dual active set
-        (Hintermueller, Ito, Kunisch, SIAM J. Optim. 13(3), 2003): first those the
-        unconstrained solution leaves inside, then, until nothing changes (``ACTIVE_SET_ROUNDS``
-        at most), those whose multiplier pulls them towards the bone are let go and those
-        left inside are held."""
+        (Hintermueller, Ito, Kunisch, SIAM J. Optim. 13(3), 2003) on the contact nodes alone
+        (``Z_(i_c, i_c')``: the block of ``K^-1``): first those the unconstrained solution
+        leaves inside, then, until nothing changes (``ACTIVE_SET_ROUNDS`` at most), those whose
+        multiplier pulls them towards the bone are let go and those left inside are held; the
+        held contacts' forces then move every free node (one solve)."""
         if not self.nodes.size:
             return unconstrained
-        rows = self.position[self.nodes]
+        rows, block = self.position[self.nodes], self.inverse.block
         gram = normals @ normals.T
         gap = np.einsum("ij,ij->i", normals, unconstrained[rows]) - offsets  # < 0: on the inner side
         held = gap < 0.0
-        x = unconstrained
+        forces = np.zeros_like(normals)
         for _ in range(ACTIVE_SET_ROUNDS):
             if not held.any():
                 return unconstrained
             h = np.flatnonzero(held)
-            multipliers = np.linalg.solve(self.columns[np.ix_(rows[h], h)] * gram[np.ix_(h, h)], gap[h])
+            multipliers = np.linalg.solve(block[np.ix_(h, h)] * gram[np.ix_(h, h)], gap[h])
             forces = np.zeros_like(normals)
             forces[h] = multipliers[:, None] * normals[h]
-            x = unconstrained - self.columns @ forces
+            at_contacts = unconstrained[rows] - block @ forces
             now = held.copy()
             now[h[multipliers > 0.0]] = False  # the force on a node is -multiplier * normal: > 0 pulls it in
             free = np.flatnonzero(~held)
-            now[free[np.einsum("ij,ij->i", normals[free], x[rows[free]]) < offsets[free]]] = True
+            now[free[np.einsum("ij,ij->i", normals[free], at_contacts[free]) < offsets[free]]] = True
             if np.array_equal(now, held):
                 break
             held = now
-        return x
+        pushes = np.zeros_like(unconstrained)
+        pushes[rows] = forces
+        return unconstrained - self.relaxer.factor.solve(pushes)
 
 
 def nearest_rotations(f: np.ndarray) -> np.ndarray:
