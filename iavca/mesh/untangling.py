@@ -188,7 +188,8 @@ def untangle_region(
         default ``threshold``): the solve stops once none is below it, and the result counts
         the elements below it (e.g. lower for elements that were that poor at rest already).
     :param stages: solves with a shrinking ``delta``, each of at most ``iterations`` L-BFGS-B
-        iterations; a solve stops early once no element of the region is below ``target``.
+        iterations; a solve stops early once no element of the region is below ``target``, and
+        the stages stop after one that leaves more elements below it than the best before.
     :param sj: (M,) the scaled Jacobians of ``model`` if already known.
     :param obstacles: the posed bones to keep the free nodes out of (see the module
         docstring), with ``edges_mm`` (N,) the nodes' mean edge lengths.
@@ -259,10 +260,13 @@ def untangle_region(
             found.nit,
             bad,
         )
+        if not bad:
+            best, best_bad = y, bad
+            break
+        if bad > best_bad and stage:
+            break  # a smaller delta made it worse (male_average's squat: 21, then 42 and 79 below)
         if bad <= best_bad:
             best, best_bad = y, bad
-        if not bad:
-            break
         energy.delta *= DELTA_SHRINK
     best = start + scale * best
     out = nodes.copy()

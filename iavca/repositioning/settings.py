@@ -71,8 +71,9 @@ class GateSettings:
     #: rings of them are put back where the relaxation started and the repair runs again
     undo_rings: tuple[int, ...] = (1, 2, 3)
     #: the optimization step: L-BFGS-B iterations of the repair's solver over the elements below
-    #: their aim and this many rings; no node farther than ``optimize_edges``
-    optimize_iterations: int = 500
+    #: their aim and this many rings; no node farther than ``optimize_edges`` (male_average's
+    #: standard squat: 11,250 elements below 0.2 after 150, 11,103 after 300, 11,107 after 500)
+    optimize_iterations: int = 250
     optimize_rings: int = 1
     optimize_edges: float = 1.0
     #: each element aims at the assessor's threshold, or this share of its rest scaled Jacobian
