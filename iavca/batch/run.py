@@ -111,14 +111,15 @@ def run_avatar(cases: list[Case], out: str) -> list[dict]:
     if not todo:
         return []
     start = time.perf_counter()
-    from ..repositioning.pipeline import prepare
+    from ..repositioning.pipeline import improves, prepare
 
     summaries = []
     try:
         model = load_avatar(todo[0].avatar, todo[0].resolution)
         work = out / "cases" / f".{todo[0].avatar_name}__{todo[0].deformer.replace('+', '-')}.fit-{os.getpid()}"
         work.mkdir(parents=True, exist_ok=True)
-        rep = prepare(model, work, deformer=todo[0].deformer)
+        finishing = any(improves(c.motion is not None) for c in todo)
+        rep = prepare(model, work, deformer=todo[0].deformer, finishing=finishing)
         fit_s = time.perf_counter() - start
     except Exception as exc:  # noqa: BLE001 - recorded per case; the batch goes on
         return [_write_case(c, out, None, error=exc, timings={}) for c in todo]

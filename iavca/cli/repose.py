@@ -141,7 +141,8 @@ def _repose(args: argparse.Namespace, out: Path, start: float) -> int:
     workers = args.workers
     model = load_avatar(args.avatar, args.resolution)
     body_map = args.map if args.osim is not None else None  # ignored for iavca's own skeleton
-    rep = prepare(model, out, deformer=args.deformer, osim=args.osim, body_map=body_map)
+    finishing = improves(bool(args.motion), args.improve)
+    rep = prepare(model, out, deformer=args.deformer, osim=args.osim, body_map=body_map, finishing=finishing)
     from ..skeleton.model import clamping
 
     records, rows, failed, clamped = [], [], [], {}

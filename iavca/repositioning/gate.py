@@ -405,6 +405,13 @@ class Gate:
         return StepResult(frame, False)
 
     # -- what depends on the avatar only, built at first use ----------------------------------
+    def with_finishing(self) -> Gate:
+        """This gate with what its finishing pass needs of the avatar built now (the interior
+        relaxer's factor, the volume zones, the bone surface, the interfaces, the aims) rather
+        than in the first pose that finishes; returns itself."""
+        _ = (self.interior_relaxer_, self.volume_restorer_, self.bone_surface_, self.interfaces_, self.optimize_target_)
+        return self
+
     @cached_property
     def optimize_target_(self) -> np.ndarray:
         """(M,) read-only: the scaled Jacobian each element aims at in the optimization step

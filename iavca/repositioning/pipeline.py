@@ -311,6 +311,7 @@ def prepare(
     body_map: str | Path | None = None,
     joints_mm: dict | None = None,
     settings: GateSettings | None = None,
+    finishing: bool = False,
 ) -> Repositioner:
     """Fit everything to ``model``; the scaled skeleton is written into ``workdir``.
 
@@ -321,6 +322,9 @@ def prepare(
     :param body_map: for a user's model, its body map (shipped name or TOML file; default: the
         shipped map that explains all of its bodies).
     :param settings: the quality gate's bounds (default :class:`GateSettings`).
+    :param finishing: build what the finishing pass needs of the avatar now
+        (:meth:`Gate.with_finishing`; ~10 s at standard), for poses that will finish, so that
+        their times hold only their own work; else the first pose that finishes builds it.
     :raises BodyMapError: a user's model no shipped map explains (naming the bodies), or a map
         that does not fit it.
     """
@@ -387,6 +391,10 @@ def prepare(
         gate=Gate.fit(model, parts, assessor, settings),
         driver=TemplateDriver(skeleton, mapper),
     )
+    if finishing:
+        start = time.perf_counter()
+        rep.gate.with_finishing()
+        log.info("the finishing pass fitted to the avatar in %.1f s", time.perf_counter() - start)
     return rep.driven_by(user, body_map) if user is not None and not given else rep
 
 
@@ -479,7 +487,12 @@ def reposition(
     model = avatar if isinstance(avatar, FEModel) else load_avatar(str(avatar), resolution)
     with tempfile.TemporaryDirectory(prefix="iavca-") as scratch:
         rep = prepare(
-            model, workdir if workdir is not None else scratch, deformer=deformer, osim=osim, body_map=body_map
+            model,
+            workdir if workdir is not None else scratch,
+            deformer=deformer,
+            osim=osim,
+            body_map=body_map,
+            finishing=improves(motion is not None, improve),
         )
         if rep.user_model:
             map_name = None
