@@ -131,3 +131,14 @@ def test_with_labels_relabels_without_touching_geometry(model):
     assert relabelled.label_ids.tolist() == [7]
     assert relabelled.nodes_mm is model.nodes_mm
     assert model.label_ids.tolist() == [1, 2, 3]
+
+
+def test_present_gives_what_np_unique_gives_for_few_and_many_indices():
+    from iavca.mesh.topology import present
+
+    rng = np.random.default_rng(3)
+    for count in (0, 5, 50_000):
+        indices = rng.integers(0, 10_000, size=(count, 4))
+        out = present(indices, 10_000)
+        assert out.dtype == np.int64
+        np.testing.assert_array_equal(out, np.unique(indices))

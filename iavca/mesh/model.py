@@ -26,7 +26,7 @@ import numpy as np
 
 from ..errors import ModelError
 from .metrics import DEGENERATE_SCALED_JACOBIAN, scaled_jacobians, signed_volumes
-from .topology import TET_FACES, readonly
+from .topology import TET_FACES, present, readonly
 
 log = logging.getLogger(__name__)
 
@@ -384,9 +384,9 @@ class FEModel:
     def nodes_within(self, nodes: np.ndarray, rings: int) -> np.ndarray:
         """(K,) sorted indices of ``nodes`` (any shape of node indices) and of every node within
         ``rings`` element rings of them (one ring: the nodes of the elements using them)."""
-        out = np.unique(nodes)
+        out = present(nodes, self.n_nodes)
         for _ in range(rings):
-            out = np.unique(self.tets[self.node_elements.of_many(out)])
+            out = present(self.tets[self.node_elements.of_many(out)], self.n_nodes)
         return out
 
     @cached_property

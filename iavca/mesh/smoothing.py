@@ -20,7 +20,7 @@ import numpy as np
 
 from .metrics import _sj_from_corners, scaled_jacobians
 from .model import FEModel
-from .topology import OPPOSITE_FACES
+from .topology import OPPOSITE_FACES, present
 
 log = logging.getLogger(__name__)
 
@@ -217,7 +217,7 @@ def improve_quality(
     done = 0
     for done in range(1, sweeps + 1):  # noqa: B007 - after the loop: how many sweeps ran
         bad = sj < threshold
-        candidates = np.unique(tets[bad])
+        candidates = present(tets[bad], model.n_nodes)
         candidates = candidates[~fixed[candidates]]
         if not candidates.size:
             break
@@ -249,7 +249,7 @@ def improve_quality(
         movers = candidates[move]
         old = nodes[movers].copy()
         nodes[movers] = best[move]
-        around = np.unique(adj.of_many(movers))
+        around = present(adj.of_many(movers), len(tets))
         new_sj = sj.copy()
         new_sj[around] = scaled_jacobians(nodes, tets[around])
         # undo moves around elements that got worse through two nodes moving at once: in each

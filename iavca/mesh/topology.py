@@ -41,3 +41,16 @@ def readonly(array: np.ndarray, dtype: np.dtype | type | None = None, name: str 
     out = np.array(arr, dtype=dtype, order="C", copy=True)
     out.flags.writeable = False
     return out
+
+
+def present(indices: np.ndarray, size: int) -> np.ndarray:
+    """(K,) int64, ascending: the distinct values of ``indices`` (any shape, each in
+    ``0..size-1``), as ``np.unique`` gives them, found by marking a (size,) mask when there are
+    many (linear time: the gate's element and node sets of ~10^5-10^6 entries, where sorting or
+    hashing costs ~0.3 s a call at standard resolution)."""
+    flat = np.asarray(indices).ravel()
+    if 8 * flat.size < size:  # few: sorting them is cheaper than a pass over the mask
+        return np.unique(flat).astype(np.int64, copy=False)
+    mask = np.zeros(size, bool)
+    mask[flat] = True
+    return np.flatnonzero(mask)

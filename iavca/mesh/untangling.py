@@ -37,6 +37,7 @@ from scipy.optimize import minimize
 from .contact import Obstacles
 from .model import FEModel
 from .quality import scaled_jacobians
+from .topology import present
 
 log = logging.getLogger(__name__)
 
@@ -79,7 +80,7 @@ def region(model: FEModel, seeds: np.ndarray, fixed: np.ndarray, rings: int) -> 
     touching one of them (the only elements their moves change)."""
     nodes = model.nodes_within(model.tets[seeds], rings)
     free = nodes[~fixed[nodes]]
-    return free, np.unique(model.node_elements.of_many(free))
+    return free, present(model.node_elements.of_many(free), model.n_elements)
 
 
 def _shape_gradients(rest_mm: np.ndarray, tets: np.ndarray) -> np.ndarray:

@@ -37,6 +37,7 @@ from ..mesh.model import FEModel
 from ..mesh.quality import scaled_jacobians
 from ..mesh.relocate import relocate_needles
 from ..mesh.smoothing import mean_edge_lengths
+from ..mesh.topology import present
 from .frame import Frame, Laps, StepResult
 from .pose_quality import RIGID_TOL_MM, PoseAssessor
 from .relaxation import InteriorRelaxer
@@ -157,7 +158,7 @@ class Gate:
         moved, offsets = warm_moves
         candidate = deformed.copy()
         candidate[moved] += offsets
-        around = np.unique(self.model.node_elements.of_many(moved))
+        around = present(self.model.node_elements.of_many(moved), self.model.n_elements)
         candidate_sj = sj.copy()
         candidate_sj[around] = scaled_jacobians(candidate, self.model.tets[around])
         if np.count_nonzero(candidate_sj < self.repair_below_) < np.count_nonzero(sj < self.repair_below_):

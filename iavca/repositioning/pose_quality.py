@@ -32,6 +32,7 @@ from ..mesh.quality import (
     min_max_dihedral,
     volumes_and_scaled_jacobians,
 )
+from ..mesh.topology import present
 from ..skeleton.transforms import SegmentTransforms
 
 
@@ -270,7 +271,7 @@ class PoseAssessor:
         measured again."""
         deviation = shapes.deviation.copy()
         deviation[moved] = self.deviations(nodes_mm, transforms, moved)
-        around = np.unique(self.rest.node_elements.of_many(moved))
+        around = present(self.rest.node_elements.of_many(moved), len(self.rest.tets))
         changed = np.zeros(len(self.rest.tets), bool)
         changed[shapes.changed] = changed[around] = True
         return self._measured(

@@ -214,7 +214,7 @@ class VolumeRestorer:
         sj = np.asarray(sj, dtype=np.float64)  # the guard compares with these, whatever earlier regions did
         normals = skin_normals(out, self.faces)
         held = self.bone.copy()
-        held[np.unique(self.tets[sj < HOLD_SJ])] = True
+        held[self.tets[sj < HOLD_SJ]] = True
         if hold is not None:
             held[hold] = True
         changes = []
@@ -270,7 +270,7 @@ class VolumeRestorer:
             bad = self._worse(positions, zone.nodes, size * u, zone.touched, sj)
             if not bad.size:
                 break
-            held[np.unique(self.tets[bad])] = True
+            held[self.tets[bad]] = True
         halvings = 0
         while bad.size and halvings < 12:
             size, halvings = 0.5 * size, halvings + 1
