@@ -51,6 +51,8 @@ STAGES = 4
 ITERATIONS = 300
 #: How often (iterations) the solver checks whether the region is untangled, to stop early.
 CHECK_EVERY = 10
+#: L-BFGS-B's memory (corrections kept), unless told: SciPy's default.
+MEMORY = 10
 #: With obstacles: the free nodes nearer a bone's surface than this many of their mean edge
 #: lengths are kept out of it ...
 CONTACT_NEAR_EDGES = 3.0
@@ -174,6 +176,7 @@ def untangle_region(
     obstacles: Obstacles | None = None,
     edges_mm: np.ndarray | None = None,
     delta: float | None = None,
+    memory: int = MEMORY,
 ) -> UntangleResult:
     """Untangle the elements of ``model`` (its nodes: the deformed positions) whose scaled
     Jacobian is below ``threshold``, moving the free nodes around them.
@@ -199,6 +202,8 @@ def untangle_region(
         barrier against inverting an element: with ``delta`` 1e-3 an inverted, nearly flat
         element costs less than one at its rest shape, so a solve over many poor elements
         can trade one element's inversion for the others' gain.
+    :param memory: the corrections L-BFGS-B keeps (``maxcor``): fewer make each iteration
+        cheaper (its bounded step costs ~O(memory x unknowns)).
     """
     nodes = model.nodes_mm
     sj = scaled_jacobians(nodes, model.tets) if sj is None else sj
@@ -250,7 +255,7 @@ def untangle_region(
             method="L-BFGS-B",
             bounds=bounds,
             callback=stop_when_untangled,
-            options={"maxiter": iterations},
+            options={"maxiter": iterations, "maxcor": memory},
         )
         y = found.x
         bad = below(y)

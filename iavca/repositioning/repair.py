@@ -141,7 +141,8 @@ def optimize_frame(
     (N, 3) as targets) over the elements below their ``target`` (M,) and ``optimize_rings``
     rings, the nodes not ``fixed`` (N,) bool nor in ``hold`` (K,) moving within
     ``optimize_edges`` of their mean edge length ``edges_mm`` (N,), kept out of the
-    ``obstacles`` if given; ``optimize_iterations`` iterations, delta ``optimize_delta``. ``sj``
+    ``obstacles`` if given; ``optimize_iterations`` iterations keeping ``optimize_memory``
+    corrections, delta ``optimize_delta``. ``sj``
     (M,): the frame's scaled Jacobians, if known. Positions that invert an element are left out
     (:func:`without_new_inversions`)."""
     s = settings
@@ -163,6 +164,7 @@ def optimize_frame(
         obstacles=obstacles,
         edges_mm=edges_mm,
         delta=s.optimize_delta,
+        memory=s.optimize_memory,
     )
     log.info(
         "optimization pass: %d free nodes; elements below their aim %d -> %d",
