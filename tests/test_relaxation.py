@@ -269,6 +269,25 @@ def test_the_relaxation_gets_the_posed_bones_as_obstacles(sitting):
     assert np.setdiff1d(test.inside(relaxed, transforms), test.inside(nodes, transforms)).size == 0
 
 
+def test_a_soft_node_left_inside_a_bone_is_taken_out_by_the_relaxation(sitting):
+    """A free soft node the frame already has inside a bone (as skinning and the repair leave
+    a few in a squat) is one the obstacles keep out: the relaxation ends with it outside."""
+    rep, nodes, shapes, transforms = sitting
+    frame = Frame(nodes, shapes, transforms)
+    free = np.flatnonzero(rep.gate.relaxation_free_)
+    obstacles = rep.gate.obstacles(frame)
+    distance, nearest = obstacles.nearest(nodes, free)
+    soft, k = int(free[np.argmin(distance)]), int(nearest[np.argmin(distance)])
+    planted = nodes.copy()
+    planted[soft] = obstacles.points[k] - 1.0 * obstacles.normals[k]  # 1 mm under the bone's surface
+    test = rep.assessor.bone_test
+    assert soft in test.inside(planted, transforms)
+    planted_frame = Frame(planted, rep.assessor.shapes(planted, transforms), transforms)
+    assert soft in rep.gate.obstacles(planted_frame).inside(planted)
+    relaxed = rep.gate.interior_relaxer_.relax(planted, obstacles=rep.gate.obstacles(planted_frame))
+    assert soft not in test.inside(relaxed, transforms)
+
+
 def test_the_optimization_pass_raises_poor_elements_moving_only_its_free_nodes_within_their_bound(sitting):
     """``optimize_frame`` on the repaired sitting: fewer elements below their aim, none
     inverted, no fixed or held node moved, none farther than OPTIMIZE_EDGES of its edge length,

@@ -116,10 +116,15 @@ class Gate:
 
     def obstacles(self, frame: Frame) -> Obstacles:
         """The bones posed in ``frame`` as obstacles for the soft tissue (:mod:`iavca.mesh.contact`):
-        the nodes to keep out are the soft nodes not inside a bone in ``frame``; margins
+        the nodes to keep out are the soft nodes, except those inside a bone in ``frame`` that
+        move rigidly with a segment (the quality report does not count them either); the ones
+        skinning or the repair left inside a bone are taken out by the relaxation's contacts
+        (female_small's standard squat: 133 after skinning, 3 after the repair, 0 after the
+        relaxation, which left one there while it kept them all as they were). Margins
         ``contact.MARGIN_EDGES`` of each node's mean edge length."""
         test = self.assessor.bone_test
-        already = test.inside(frame.nodes_mm, frame.transforms)
+        counted = test.inside(frame.nodes_mm, frame.transforms, frame.shapes.deviation <= RIGID_TOL_MM)
+        already = np.setdiff1d(test.inside(frame.nodes_mm, frame.transforms), counted, assume_unique=True)
 
         def inside(positions: np.ndarray) -> np.ndarray:
             return np.setdiff1d(test.inside(positions, frame.transforms), already, assume_unique=True)
