@@ -22,6 +22,7 @@ SuperLU's own ordering and finds the inverse's entries by full solves: the slowe
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import scipy.sparse as sp
@@ -56,12 +57,17 @@ class Factor:
         out[self.order] = self.lu.solve(rhs[self.order])
         return out
 
+    @cached_property
+    def position(self) -> np.ndarray:
+        """(F,) where each row of ``A`` is in the factored order (the inverse of ``order``)."""
+        out = np.empty(self.order.size, np.int64)
+        out[self.order] = np.arange(self.order.size)
+        return out
+
     def half_columns(self, rows: np.ndarray) -> sp.csc_matrix:
         """(F, K) ``L^-1 e`` of each row of ``A`` in ``rows`` (K,), in the factored order
         (with METIS's order only)."""
-        position = np.empty(self.order.size, np.int64)
-        position[self.order] = np.arange(self.order.size)
-        lower, n = self.lower, self.order.size
+        position, lower, n = self.position, self.lower, self.order.size
         work, path, values = np.zeros(n), np.empty(n, np.int64), np.empty(n)
         indices, data, starts = [], [], [0]
         for row in rows:

@@ -266,13 +266,12 @@ def untangle_region(
             found.nit,
             bad,
         )
-        if not bad:
-            best, best_bad = y, bad
-            break
         if bad > best_bad and stage:
             break  # a smaller delta made it worse (male_average's squat: 21, then 42 and 79 below)
         if bad <= best_bad:
             best, best_bad = y, bad
+        if not bad:
+            break
         energy.delta *= DELTA_SHRINK
     best = start + scale * best
     out = nodes.copy()

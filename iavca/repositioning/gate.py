@@ -117,10 +117,10 @@ class Gate:
     def obstacles(self, frame: Frame) -> Obstacles:
         """The bones posed in ``frame`` as obstacles for the soft tissue (:mod:`iavca.mesh.contact`):
         the nodes to keep out are the soft nodes, except those inside a bone in ``frame`` that
-        move rigidly with a segment (the quality report does not count them either); the ones
-        skinning or the repair left inside a bone are taken out by the relaxation's contacts
+        move rigidly with a segment (the quality report does not count them either), so the
+        relaxation's contacts also take out those skinning or the repair left inside a bone
         (female_small's standard squat: 133 after skinning, 3 after the repair, 0 after the
-        relaxation, which left one there while it kept them all as they were). Margins
+        relaxation; with only newly inside nodes kept out, one stayed to the end). Margins
         ``contact.MARGIN_EDGES`` of each node's mean edge length."""
         test = self.assessor.bone_test
         counted = test.inside(frame.nodes_mm, frame.transforms, frame.shapes.deviation <= RIGID_TOL_MM)

@@ -183,7 +183,7 @@ class _Contacts:
         held contacts' forces then move every free node (one solve)."""
         if not self.nodes.size:
             return unconstrained
-        rows, block = self.position[self.nodes], self.inverse.block
+        rows, block = self.inverse.rows, self.inverse.block  # the contact nodes among the free ones
         gram = normals @ normals.T
         gap = np.einsum("ij,ij->i", normals, unconstrained[rows]) - offsets  # < 0: on the inner side
         held = gap < 0.0

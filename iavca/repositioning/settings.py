@@ -74,11 +74,11 @@ class GateSettings:
     #: their aim and this many rings; no node farther than ``optimize_edges`` (male_average's
     #: standard squat: 11,250 elements below 0.2 after 150, 11,103 after 300, 11,107 after 500)
     optimize_iterations: int = 250
-    #: ... keeping this many corrections (L-BFGS-B's ``maxcor``; the squat's step 14.9 s with
-    #: SciPy's 10, 10.5 s with 5, 11,139 and 11,138 elements below 0.2; with 3 11,159)
-    optimize_memory: int = 5
     optimize_rings: int = 1
     optimize_edges: float = 1.0
+    #: L-BFGS-B's corrections kept there (``maxcor``; the squat's step 14.9 s with SciPy's 10,
+    #: 10.5 s with 5, 11,139 and 11,138 elements below 0.2; with 3 11,159)
+    optimize_memory: int = 5
     #: each element aims at the assessor's threshold, or this share of its rest scaled Jacobian
     optimize_rest_share: float = 0.9
     #: the solver's delta there: small, so that its objective is a barrier against inversion
