@@ -2,7 +2,8 @@
 `iavca repose` on a preset, the shipped walking cycle resampled to the number of frames asked
 for, XDMF series and quality report written; prints the stage times and per-frame figures.
 
-    .venv/bin/python bench/bench_motion.py [--preset male_average] [--frames 100] [--resolution standard] [--workers N]
+    .venv/bin/python bench/bench_motion.py [--preset male_average] [--frames 100] [--resolution standard]
+        [--workers N] [--no-skin-contact]
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=100)
     ap.add_argument("--resolution", default="standard")
     ap.add_argument("--workers", type=int, default=1, help="worker processes (default 1, as iavca repose)")
+    ap.add_argument("--no-skin-contact", action="store_true", help="as iavca repose --no-skin-contact")
     args = ap.parse_args()
     walking = Path(__file__).resolve().parents[1] / "skeletons" / "poses" / "walking.mot"
     span = float(read_motion(walking).times_s[-1])
@@ -46,6 +48,7 @@ def main() -> None:
                 str(out),
                 "--workers",
                 str(args.workers),
+                *(["--no-skin-contact"] if args.no_skin_contact else []),
             ]
         )
         total = time.perf_counter() - start
@@ -72,7 +75,10 @@ def main() -> None:
         f"skin moved by the repair: max {max(r['skin_repair_mm'] for r in records):.1f} mm; "
         f"smallest altitude {min(r['min_altitude_mm'] for r in records):.3f} mm, dihedral "
         f"{min(r['min_dihedral_deg'] for r in records):.2f} deg, time step "
-        f"{min(r['time_step_us'] for r in records):.3f} us"
+        f"{min(r['time_step_us'] for r in records):.3f} us; skin nodes inside the body: max "
+        f"{max(r['skin_nodes_inside_body'] for r in records)}, skin triangle pairs crossing: max "
+        f"{max(r['skin_faces_crossing'] for r in records)}; skin contact "
+        f"{sum(r['step_seconds'].get('skin', 0.0) for r in records):.1f} s in all"
     )
     print(f"outputs {size_mb:.0f} MB")
 

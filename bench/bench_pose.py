@@ -18,7 +18,7 @@ import iavca.avatars
 from iavca.repositioning.pipeline import pose_frames, prepare
 from iavca.skeleton.poses import named_poses
 
-STEPS = ("deform", "repair", "relax", "optimize", "volume", "smooth", "needles", "assess")
+STEPS = ("deform", "repair", "relax", "optimize", "volume", "smooth", "skin", "needles", "assess")
 
 
 class PeakMemory:
@@ -54,7 +54,7 @@ def main() -> None:
     ap.add_argument("--poses", nargs="+", default=sorted(named_poses()))
     ap.add_argument("--resolution", default="standard")
     args = ap.parse_args()
-    figures = ["peak MB", "inverted", "SJ<0.2 %", "in bone", "soft vol %", "alt mm", "dih deg"]
+    figures = ["peak MB", "inverted", "SJ<0.2 %", "in bone", "soft vol %", "alt mm", "dih deg", "skin in", "skin x"]
     header = ["avatar", "pose", "s", *STEPS, *figures]
     print("| " + " | ".join(header) + " |")
     print("|" + "---|" * len(header))
@@ -83,6 +83,8 @@ def main() -> None:
                     f"{100 * q.soft_volume_change:+.2f}",
                     f"{q.min_altitude_mm:.3f}",
                     f"{q.min_dihedral_deg:.2f}",
+                    f"{q.skin_nodes_inside_body}",
+                    f"{q.skin_faces_crossing}",
                 ]
                 print("| " + " | ".join(cells) + " |", flush=True)
     print(f"worst pose {worst:.1f} s (target 10 s)")

@@ -48,17 +48,24 @@ def test_convert_and_errors(tmp_path, capsys):
     assert err.startswith("iavca: error: ") and "no such file" in err and err.count("\n") == 1
 
 
-def test_strict_counts_needles_as_misses():
-    """``iavca repose --strict`` fails a frame with inverted elements or with an element below
-    the gate's needle bounds (altitude 0.3 mm, dihedral 2 deg)."""
+def test_strict_counts_needles_and_skin_overlap_as_misses():
+    """``iavca repose --strict`` fails a frame with inverted elements, with an element below
+    the gate's needle bounds (altitude 0.3 mm, dihedral 2 deg), or with skin inside the body
+    or skin triangles crossing."""
     from types import SimpleNamespace
 
     from iavca.cli.repose import _missed
     from iavca.repositioning.settings import GateSettings
 
     s = GateSettings()
-    good = SimpleNamespace(n_inverted=0, min_altitude_mm=0.31, min_dihedral_deg=2.5)
-    assert _missed(good, s) == ""
-    assert _missed(SimpleNamespace(n_inverted=2, min_altitude_mm=0.4, min_dihedral_deg=3.0), s) == "2 inverted"
-    thin = SimpleNamespace(n_inverted=0, min_altitude_mm=0.12, min_dihedral_deg=1.5)
+
+    def quality(**kw):
+        base = dict(n_inverted=0, min_altitude_mm=0.31, min_dihedral_deg=2.5, skin_nodes_inside_body=0)
+        return SimpleNamespace(**{**base, "skin_faces_crossing": 0, **kw})
+
+    assert _missed(quality(), s) == ""
+    assert _missed(quality(n_inverted=2, min_altitude_mm=0.4, min_dihedral_deg=3.0), s) == "2 inverted"
+    thin = quality(min_altitude_mm=0.12, min_dihedral_deg=1.5)
     assert _missed(thin, s) == "altitude 0.120 < 0.3 mm, dihedral 1.50 < 2 deg"
+    folded = quality(skin_nodes_inside_body=4, skin_faces_crossing=7)
+    assert _missed(folded, s) == "4 skin nodes inside the body, 7 skin triangle pairs crossing"

@@ -51,10 +51,10 @@ def test_repose_writes_every_output(tmp_path, capsys):
     records = json.loads((out / "quality.json").read_text())["records"]
     assert [r["pose"] for r in records] == ["walking"] * 2 + ["standing"]
     assert all(r["bone_rigidity_error_mm"] < 1e-6 for r in records)
-    # the skin inside the body is counted on finished poses only (~2 s a pose at standard)
-    assert [r["skin_nodes_inside_body"] for r in records[:2]] == [None, None] and isinstance(
-        records[-1]["skin_nodes_inside_body"], int
-    )
+    # the body overlapping itself is counted on every frame, and the skin contact ran
+    assert all(isinstance(r[k], int) for r in records for k in ("skin_nodes_inside_body", "skin_faces_crossing"))
+    assert json.loads((out / "quality.json").read_text())["skin_contact"] is True
+    assert all("skin" in r["step_seconds"] for r in records)
     standing = records[-1]  # a pose gets the finishing pass: its volume restoration is reported per region
     assert all(set(z) == {"name", "before_mm3", "after_mm3", "offset_mm", "held"} for z in standing["volume_regions"])
     assert standing["volume_bulge_mm"] == max(
@@ -114,7 +114,7 @@ def test_quality_gate_untangles_walking_and_moves_skin_only_a_little(tmp_path):
     _, frames = pose_frames(rep.skeleton, "walking")
     values = frames[0].values
     deformed = rep.deformer.deform(rep.mapper.map(rep.skeleton.forward_kinematics(values)).transforms)
-    result = rep.pose(values, "walking")
+    result = rep.pose(values, "walking", skin_contact=False)  # the repair alone
     assert result.inverted_before_repair > 0 and result.quality.n_inverted == 0
     bone = rep.parts.segmentation.node_is_bone
     assert np.array_equal(result.nodes_mm[bone], deformed[bone])
@@ -149,13 +149,13 @@ def test_quality_gate_untangles_walking_and_moves_skin_only_a_little(tmp_path):
     assert np.all(np.linalg.norm(result.nodes_mm - repaired, axis=1) <= settings.needle_move_mm + 1e-9)
     assert np.allclose(repaired[relocated], deformed[relocated])  # untouched by the repair
     # the same frame again, started from this repair (as a motion's next frame is): nothing left to do
-    again = rep.pose(values, "walking", warm_start=result)
+    again = rep.pose(values, "walking", warm_start=result, skin_contact=False)
     assert again.inverted_before_repair == result.inverted_before_repair and again.quality.n_inverted == 0
     np.testing.assert_array_equal(again.nodes_mm, result.nodes_mm)
     # a motion on two worker processes: frames in order, worker w taking frames w, w + 2, ...
     # each warm-started from its own previous frame
     names = ["a", "b", "c"]
-    two = list(rep.poses([values] * 3, names, workers=2))
+    two = list(rep.poses([values] * 3, names, workers=2, skin_contact=False))
     assert [f.name for f in two] == names
     np.testing.assert_array_equal(two[0].nodes_mm, result.nodes_mm)  # both workers start cold
     np.testing.assert_array_equal(two[1].nodes_mm, result.nodes_mm)
@@ -217,8 +217,8 @@ def test_a_pose_ends_with_a_bounded_smoothing_pass(tmp_path):
     model = make(preset="female_small", resolution="small")
     rep = prepare(model, tmp_path)
     _, frames = pose_frames(rep.skeleton, "sitting")
-    plain = rep.pose(frames[0].values, "sitting")
-    finished = rep.pose(frames[0].values, "sitting", improve=True)
+    plain = rep.pose(frames[0].values, "sitting", skin_contact=False)
+    finished = rep.pose(frames[0].values, "sitting", improve=True, skin_contact=False)
     assert plain.smoothed_nodes == 0 < finished.smoothed_nodes and plain.volume_zones == () and finished.volume_zones
     # the steps' seconds: the finishing pass's only where it ran, and they add up to the pose's
     assert set(plain.step_seconds) == {"deform", "repair", "needles", "assess"}
@@ -231,8 +231,8 @@ def test_a_pose_ends_with_a_bounded_smoothing_pass(tmp_path):
     assert finished.quality.n_inverted == 0 and finished.quality.soft_nodes_inside_bone == 0
     from iavca.mesh.overlap import skin_inside_body
 
-    assert plain.quality.skin_nodes_inside_body is None
-    assert finished.quality.skin_nodes_inside_body == skin_inside_body(model, finished.nodes_mm).size
+    for result in (plain, finished):
+        assert result.quality.skin_nodes_inside_body == skin_inside_body(model, result.nodes_mm).size
     where = (
         finished.quality.skin_inside_body_where
     )  # per transition region or segment, most first (measured: 116, Hip_R 38, Hip_L 28, ...)
@@ -240,7 +240,6 @@ def test_a_pose_ends_with_a_bounded_smoothing_pass(tmp_path):
         where.values(), reverse=True
     )
     assert set(where) <= {r.name for r in rep.parts.segmentation.regions} | set(rep.parts.segmentation.segments)
-    assert plain.quality.skin_inside_body_where is None
     bone = rep.parts.segmentation.node_is_bone
     np.testing.assert_array_equal(finished.nodes_mm[bone], plain.nodes_mm[bone])
     smoothed = improve_frame(model.with_nodes(plain.nodes_mm), rep.parts, rep.gate.edges_mm_, rep.gate.interfaces_)

@@ -68,7 +68,7 @@ def sitting(tmp_path_factory):
     rep = prepare(make(preset="male_average", resolution="small"), tmp_path_factory.mktemp("sit"))
     _, frames = pose_frames(rep.skeleton, "sitting")
     transforms = rep.mapper.map(rep.skeleton.forward_kinematics(frames[0].values)).transforms
-    repaired = rep.pose(frames[0].values, "sitting")
+    repaired = rep.pose(frames[0].values, "sitting", skin_contact=False)
     return rep, repaired.nodes_mm, rep.assessor.shapes(repaired.nodes_mm, transforms), transforms
 
 

@@ -61,7 +61,7 @@ def test_each_family_is_detected_and_drives_the_avatar_within_half_a_degree(mode
     assert 0.7 < reg.scale < 1.0  # the models are ~1.75-1.8 m, the avatar 1.52 m
     assert max(reg.axis_error_deg.values()) < 2.0  # the legs' axes differ by the models' geometry
     worst = 0.0
-    for fr in driven.poses(_frames(user, 5), [f"f{k}" for k in range(5)]):
+    for fr in driven.poses(_frames(user, 5), [f"f{k}" for k in range(5)], skin_contact=False):  # kinematics only
         assert fr.quality.n_inverted == 0
         worst = max(worst, fr.fidelity.worst_deg)
         # every body the avatar moves rigidly is compared
@@ -76,7 +76,7 @@ def test_bones_follow_opensim_itself(models, rep):
     driven = rep.driven_by(path)
     user = driven.skeleton
     values = _frames(user, 5)[2]  # mid-stride
-    fr = driven.pose(values, "stride")
+    fr = driven.pose(values, "stride", skin_contact=False)
     m = osim.Model(str(path))
     state = m.initSystem()
 
@@ -130,7 +130,8 @@ def test_cli_repose_with_a_users_model(models, tmp_path, capsys):
     )
     out = tmp_path / "out"
     args = ["repose", "preset:female_small", "--resolution", "small", "--osim", str(models["Rajagopal2016"])]
-    assert main([*args, "--motion", str(tmp_path / "m.mot"), "-o", str(out)]) == 0
+    assert main([*args, "--motion", str(tmp_path / "m.mot"), "--no-skin-contact", "-o", str(out)]) == 0
+    assert json.loads((out / "quality.json").read_text())["skin_contact"] is False
     printed = capsys.readouterr().out
     assert "follow deg" in printed
     q = json.loads((out / "quality.json").read_text())

@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from iavca.mesh.metrics import vertex_normals
 from iavca.mesh.quality import volumes_and_scaled_jacobians
-from iavca.repositioning.volume import GUARD_SJ, skin_normals
+from iavca.repositioning.volume import GUARD_SJ
 
 
 @pytest.fixture(scope="module")
@@ -28,7 +29,7 @@ def _soft_volume(rep, nodes):
 
 
 def test_skin_normals_point_out_of_a_block(model):
-    normals = skin_normals(model.nodes_mm, model.boundary_faces)
+    normals = vertex_normals(model.nodes_mm, model.boundary_faces)
     centre = model.nodes_mm.mean(axis=0)
     skin = model.boundary_nodes
     assert np.allclose(np.linalg.norm(normals[skin], axis=1), 1.0)

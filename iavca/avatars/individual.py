@@ -40,6 +40,7 @@ from ..mesh.model import FEModel, connected_pieces
 from ..mesh.quality import assess, scaled_jacobians
 from ..mesh.rbf import ThinPlateSpline
 from ..mesh.relocate import relocate_needles
+from ..mesh.selfcontact import uncross_skin
 from ..mesh.smoothing import improve_quality, interface_normals, mean_edge_lengths, untangle_patches_nodewise
 from ..mesh.untangling import untangle_region
 from .store import StandardAnatomy
@@ -187,6 +188,27 @@ def _lift_needles(
         nodes, remaining = relocated.nodes_mm, relocated.needles_after
     log.info("needle elements (altitude, dihedral): %d -> %d", needles.size, remaining)
     return nodes
+
+
+def _uncross_skin(model: FEModel, std: StandardAnatomy, bone_node: np.ndarray) -> np.ndarray:
+    """(N, 3) ``model``'s nodes with no skin triangles crossing each other: where two parts of
+    the target surface touch (at small resolution the hands on the thighs and the toes: 10-18
+    crossing pairs, 1-3 skin nodes inside the body), the corners of the crossing triangles are
+    moved one at a time (:func:`iavca.mesh.selfcontact.uncross_skin`), each at most its mean
+    edge length, keeping the needle bounds; bone and joint nodes stay."""
+    movable = ~bone_node
+    movable[std.joint_nodes] = False
+    done = uncross_skin(
+        model.nodes_mm,
+        model.boundary_faces,
+        model.tets,
+        model.node_elements,
+        movable,
+        mean_edge_lengths(model),
+        min_altitude_mm=NEEDLE_ALTITUDE_MM,
+        min_dihedral_deg=NEEDLE_DIHEDRAL_DEG,
+    )
+    return done.nodes_mm
 
 
 @dataclass(frozen=True)
@@ -391,6 +413,7 @@ def individualize(
     slide[skin_nodes] = np.minimum(slide[skin_nodes], SKIN_SLIDE_EDGES * edges[skin_nodes])
     repaired = improve_quality(model, fixed, sweeps=quality_sweeps, normals=normals, n_random=8, max_move_mm=slide)
     model = model.with_nodes(_lift_needles(model.with_nodes(repaired.nodes_mm), std, bone_node, on_bone_surface))
+    model = model.with_nodes(_uncross_skin(model, std, bone_node))
     q = assess(model)
     report = IndividualReport(
         n_centres,

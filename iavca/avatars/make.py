@@ -33,7 +33,7 @@ log = logging.getLogger(__name__)
 
 #: Bump when the individualization method changes results (invalidates cached avatars);
 #: docs/design-notes/avatars.md says what each version changed.
-METHOD_VERSION = 10
+METHOD_VERSION = 11
 
 
 def cache_dir() -> Path:

@@ -53,6 +53,7 @@ QUALITY_FIELDS = (
     "bone_rigidity_error_mm",
     "soft_nodes_inside_bone",
     "skin_nodes_inside_body",
+    "skin_faces_crossing",
     "skin_repair_mm",
     "volume_bulge_mm",
     "fidelity_deg",
@@ -64,6 +65,7 @@ SUMMARY_FIELDS = ("case", "avatar", "what", "deformer", "frames", *QUALITY_FIELD
 def worst_quality(frames) -> dict:
     """The worst of each :data:`QUALITY_FIELDS` figure over a case's frame results."""
     inside = [f.quality.skin_nodes_inside_body for f in frames if f.quality.skin_nodes_inside_body is not None]
+    crossing = [f.quality.skin_faces_crossing for f in frames if f.quality.skin_faces_crossing is not None]
     return {
         "inverted": max(f.quality.n_inverted for f in frames),
         "share_sj_below_0_2": max(f.quality.share_sj_below_threshold for f in frames),
@@ -73,6 +75,7 @@ def worst_quality(frames) -> dict:
         "bone_rigidity_error_mm": max(f.quality.bone_rigidity_error_mm for f in frames),
         "soft_nodes_inside_bone": max(f.quality.soft_nodes_inside_bone for f in frames),
         "skin_nodes_inside_body": max(inside, default=None),
+        "skin_faces_crossing": max(crossing, default=None),
         "skin_repair_mm": max(f.skin_repair_mm for f in frames),
         "volume_bulge_mm": max((f.bulge_mm for f in frames), key=abs),
         "fidelity_deg": max((f.fidelity.worst_deg for f in frames if f.fidelity is not None), default=None),

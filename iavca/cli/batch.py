@@ -56,6 +56,7 @@ def summary_table(rows: list[dict]) -> str:
             number(r, "bone_rigidity_error_mm", ".1e"),
             str(r.get("soft_nodes_inside_bone", "")),
             str(r.get("skin_nodes_inside_body", "")),
+            str(r.get("skin_faces_crossing", "")),
             number(r, "skin_repair_mm", ".1f"),
             number(r, "volume_bulge_mm", "+.1f"),
             number(r, "fidelity_deg", ".1e"),

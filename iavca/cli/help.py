@@ -17,7 +17,8 @@ table columns:
   soft vol %     change of the soft tissue's volume from rest
   rigidity mm    how far a bone node is from its segment's rigid motion (0 to rounding)
   soft in bone   soft-tissue nodes inside a bone of another segment (target 0)
-  skin in body   skin nodes inside other tissue (the body overlapping itself; finished poses)
+  skin in body   skin nodes inside other tissue (the body overlapping itself; target 0)
+  skin x         pairs of skin triangles crossing each other (target 0)
   skin fix mm    how far the gate moved a skin node beyond the volume restoration's bulge
   bulge mm       the volume restoration's largest skin offset (+ outwards)
   follow deg     with --osim of a user's model: the largest angle between a bone's rotation

@@ -40,6 +40,7 @@ def _row(name: str, fr) -> list[str]:
         f"{q.bone_rigidity_error_mm:.1e}",
         str(q.soft_nodes_inside_bone),
         "-" if q.skin_nodes_inside_body is None else str(q.skin_nodes_inside_body),
+        "-" if q.skin_faces_crossing is None else str(q.skin_faces_crossing),
         f"{fr.skin_repair_mm:.1f}",
         f"{fr.bulge_mm:+.1f}",
         "-" if fr.fidelity is None else f"{fr.fidelity.worst_deg:.1e}",
@@ -166,6 +167,7 @@ def _repose(args: argparse.Namespace, out: Path, start: float) -> int:
                 workers=workers if is_motion else 1,
                 improve=improves(is_motion, args.improve),
                 restore_volume=args.volume,
+                skin_contact=args.skin_contact,
             )
             positions = stream_positions(frames, results, keep_positions=not is_motion, after=advance)
             if is_motion:
@@ -209,6 +211,7 @@ def _repose(args: argparse.Namespace, out: Path, start: float) -> int:
             {
                 "avatar": args.avatar,
                 "deformer": args.deformer,
+                "skin_contact": args.skin_contact,
                 "clamped": clamped,
                 **_driver_record(rep),
                 "records": records,
@@ -222,8 +225,8 @@ def _repose(args: argparse.Namespace, out: Path, start: float) -> int:
         print(f"wrote {args.output} ({time.perf_counter() - start:.1f} s)")
     if failed:
         log.error(
-            "%d poses/frames miss the gate's bounds (inverted elements, or needles below the altitude "
-            "or dihedral bound): %s",
+            "%d poses/frames miss the gate's bounds (inverted elements, needles below the altitude "
+            "or dihedral bound, or skin inside the body): %s",
             len(failed),
             ", ".join(failed[:10]),
         )
@@ -234,7 +237,8 @@ def _repose(args: argparse.Namespace, out: Path, start: float) -> int:
 
 def _missed(q, settings) -> str:
     """What a frame's quality misses of the gate's hard bounds ('' when nothing): inverted
-    elements, the smallest altitude and dihedral below the needle bounds."""
+    elements, the smallest altitude and dihedral below the needle bounds, skin nodes inside the
+    body and skin triangles crossing each other."""
     out = []
     if q.n_inverted:
         out.append(f"{q.n_inverted} inverted")
@@ -242,6 +246,10 @@ def _missed(q, settings) -> str:
         out.append(f"altitude {q.min_altitude_mm:.3f} < {settings.needle_altitude_mm:g} mm")
     if q.min_dihedral_deg < settings.needle_dihedral_deg:
         out.append(f"dihedral {q.min_dihedral_deg:.2f} < {settings.needle_dihedral_deg:g} deg")
+    if q.skin_nodes_inside_body:
+        out.append(f"{q.skin_nodes_inside_body} skin nodes inside the body")
+    if q.skin_faces_crossing:
+        out.append(f"{q.skin_faces_crossing} skin triangle pairs crossing")
     return ", ".join(out)
 
 
@@ -327,13 +335,21 @@ def add_parser(sub) -> None:
         default=True,
         help="restore each joint band's soft-tissue volume in the finishing pass (default yes)",
     )
+    p.add_argument(
+        "--skin-contact",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="keep the skin out of the body where a fold makes it overlap itself (default yes; ~1-3 s a frame "
+        "where it does)",
+    )
     p.add_argument("--k", action="store_true", help="also write each pose as an LS-DYNA deck (POSE.k)")
     p.add_argument("--split", action="store_true", help="with --k: the Parts/Elements/Nodes layout in POSE/")
     p.add_argument("--no-png", action="store_true", help="no picture of each pose")
     p.add_argument(
         "--strict",
         action="store_true",
-        help="exit non-zero when a frame keeps inverted elements or needles (altitude < 0.3 mm, dihedral < 2 deg)",
+        help="exit non-zero when a frame keeps inverted elements, needles (altitude < 0.3 mm, dihedral < 2 deg), "
+        "skin nodes inside the body or crossing skin triangles",
     )
     p.add_argument(
         "--strict-ranges", action="store_true", help="refuse motions outside the coordinate ranges instead of clamping"

@@ -10,6 +10,7 @@ SHARED_COLUMNS = (
     "rigidity mm",
     "soft in bone",
     "skin in body",
+    "skin x",
     "skin fix mm",
     "bulge mm",
     "follow deg",

@@ -22,16 +22,32 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .metrics import vertex_normals
 from .model import FEModel, outer_faces
 
 #: A node in contact is kept this many of its mean edge lengths outside the bone's tangent
 #: plane (~1 mm at standard resolution): enough that the exact test no longer finds it inside
 #: where the surface curves away.
 MARGIN_EDGES = 0.1
+
+
+class ContactObstacles(Protocol):
+    """What the relaxation's contact needs of its obstacles (:class:`Obstacles`, the posed bones;
+    :class:`iavca.mesh.selfcontact.SkinContact`, the skin for itself; or both)."""
+
+    def inside(self, nodes_mm: np.ndarray) -> np.ndarray:
+        """(K,) sorted: the nodes at ``nodes_mm`` (N, 3) that are inside an obstacle."""
+        ...
+
+    def planes(self, nodes_mm: np.ndarray, which: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """((K, 3) unit normals, (K,) offsets mm): node ``which[k]`` must keep
+        ``normals[k] . x >= offsets[k]``."""
+        ...
 
 
 @dataclass(frozen=True, eq=False)
@@ -55,15 +71,11 @@ class BoneSurface:
         """The obstacles for node positions ``nodes_mm`` (N, 3) whose bone nodes stay where
         they are: ``margin_mm`` (N,) each node's margin, ``inside((N, 3)) -> (K,)`` the soft
         nodes to keep out that are inside a bone at the given positions."""
-        from ..repositioning.volume import (
-            skin_normals,
-        )  # area-weighted node normals of any triangles, not only the skin's
-
         nodes_mm = np.asarray(nodes_mm, float)
         points = nodes_mm[self.nodes]
         return Obstacles(
             points,
-            skin_normals(nodes_mm, self.faces)[self.nodes],
+            vertex_normals(nodes_mm, self.faces)[self.nodes],
             cKDTree(points),
             np.asarray(margin_mm, float),
             inside,

@@ -549,18 +549,19 @@ def blend_dual_quaternions(
 
 @numba.njit(cache=True, nogil=True)
 def node_elements(tets: np.ndarray, n_nodes: int) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover - compiled
-    """Node -> element adjacency of ``tets`` (M, 4) as CSR ``(indptr (N + 1,), indices)``: the
-    elements of node ``n`` are ``indices[indptr[n]:indptr[n + 1]]``, ascending (a counting sort)."""
+    """Node -> element adjacency of ``tets`` (M, K: tets, or triangles) as CSR ``(indptr (N + 1,),
+    indices)``: the elements of node ``n`` are ``indices[indptr[n]:indptr[n + 1]]``, ascending
+    (a counting sort)."""
     indptr = np.zeros(n_nodes + 1, np.int64)
     for t in range(tets.shape[0]):
-        for c in range(4):
+        for c in range(tets.shape[1]):
             indptr[tets[t, c] + 1] += 1
     for n in range(n_nodes):
         indptr[n + 1] += indptr[n]
     fill = indptr[:-1].copy()
-    indices = np.empty(4 * tets.shape[0], np.int64)
+    indices = np.empty(tets.shape[0] * tets.shape[1], np.int64)
     for t in range(tets.shape[0]):
-        for c in range(4):
+        for c in range(tets.shape[1]):
             n = tets[t, c]
             indices[fill[n]] = t
             fill[n] += 1
@@ -797,3 +798,176 @@ def unit_lower_path_solve(
         values[p] = work[path[p]]
         work[path[p]] = 0.0
     return k
+
+
+@numba.njit(cache=True, nogil=True)
+def _segment_crosses_triangle(
+    p: np.ndarray, q: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray
+) -> bool:  # pragma: no cover - compiled
+    """Whether the segment ``p``-``q`` (3,) passes through the triangle ``a``, ``b``, ``c``
+    (3,) strictly inside both (Moeller-Trumbore: its parameter in (0, 1), the barycentric
+    coordinates of the crossing in (0, 1)); a segment in the triangle's plane does not."""
+    e1x, e1y, e1z = b[0] - a[0], b[1] - a[1], b[2] - a[2]
+    e2x, e2y, e2z = c[0] - a[0], c[1] - a[1], c[2] - a[2]
+    dx, dy, dz = q[0] - p[0], q[1] - p[1], q[2] - p[2]
+    hx, hy, hz = dy * e2z - dz * e2y, dz * e2x - dx * e2z, dx * e2y - dy * e2x
+    det = e1x * hx + e1y * hy + e1z * hz
+    if det == 0.0:
+        return False
+    r = 1.0 / det
+    sx, sy, sz = p[0] - a[0], p[1] - a[1], p[2] - a[2]
+    u = (sx * hx + sy * hy + sz * hz) * r
+    if u <= 0.0 or u >= 1.0:
+        return False
+    kx, ky, kz = sy * e1z - sz * e1y, sz * e1x - sx * e1z, sx * e1y - sy * e1x
+    v = (dx * kx + dy * ky + dz * kz) * r
+    if v <= 0.0 or u + v >= 1.0:
+        return False
+    t = (e2x * kx + e2y * ky + e2z * kz) * r
+    return 0.0 < t < 1.0
+
+
+@numba.njit(cache=True, nogil=True)
+def _triangles_cross(nodes: np.ndarray, f: np.ndarray, g: np.ndarray) -> bool:  # pragma: no cover - compiled
+    """Whether triangles ``f`` and ``g`` (3,) node indices over ``nodes`` (N, 3) intersect: an
+    edge of one passes through the other (two triangles in general position that intersect
+    always have such an edge)."""
+    for i in range(3):
+        p, q = nodes[f[i]], nodes[f[(i + 1) % 3]]
+        if _segment_crosses_triangle(p, q, nodes[g[0]], nodes[g[1]], nodes[g[2]]):
+            return True
+        p, q = nodes[g[i]], nodes[g[(i + 1) % 3]]
+        if _segment_crosses_triangle(p, q, nodes[f[0]], nodes[f[1]], nodes[f[2]]):
+            return True
+    return False
+
+
+@numba.njit(cache=True, nogil=True)
+def crossing_triangle_pairs(
+    nodes: np.ndarray, faces: np.ndarray, low: np.ndarray, cell_mm: float, shape: np.ndarray, big: np.ndarray
+) -> np.ndarray:  # pragma: no cover - compiled
+    """(K, 2) the pairs ``i < j`` of ``faces`` (F, 3) over ``nodes`` (N, 3) that intersect
+    (:func:`_triangles_cross`) and share no node. Broad phase: each triangle not ``big`` (F,)
+    bool is entered in the cells of a uniform grid (from ``low`` (3,), cubic cells of
+    ``cell_mm``, ``shape`` (3,)) its bounding box overlaps; the triangles of one cell are tested
+    in pairs whose boxes overlap, each pair in the one cell holding the lowest corner of the
+    boxes' overlap; each big triangle is tested against every other whose box overlaps its own."""
+    n = faces.shape[0]
+    lo = np.empty((n, 3))
+    hi = np.empty((n, 3))
+    first = np.empty((n, 3), np.int64)
+    last = np.empty((n, 3), np.int64)
+    entries = 0
+    for f in range(n):
+        count = 1
+        for ax in range(3):
+            a, b, c = nodes[faces[f, 0], ax], nodes[faces[f, 1], ax], nodes[faces[f, 2], ax]
+            lo[f, ax], hi[f, ax] = min(a, b, c), max(a, b, c)
+            first[f, ax] = min(max(int(np.floor((lo[f, ax] - low[ax]) / cell_mm)), 0), shape[ax] - 1)
+            last[f, ax] = min(max(int(np.floor((hi[f, ax] - low[ax]) / cell_mm)), 0), shape[ax] - 1)
+            count *= last[f, ax] - first[f, ax] + 1
+        if not big[f]:
+            entries += count
+    cells = np.empty(entries, np.int64)
+    owners = np.empty(entries, np.int64)
+    k = 0
+    for f in range(n):
+        if big[f]:
+            continue
+        for cz in range(first[f, 2], last[f, 2] + 1):
+            for cy in range(first[f, 1], last[f, 1] + 1):
+                for cx in range(first[f, 0], last[f, 0] + 1):
+                    cells[k] = (cz * shape[1] + cy) * shape[0] + cx
+                    owners[k] = f
+                    k += 1
+    order = np.argsort(cells, kind="mergesort")
+    found = []
+    start = 0
+    while start < entries:
+        cell = cells[order[start]]
+        stop = start
+        while stop < entries and cells[order[stop]] == cell:
+            stop += 1
+        cx = cell % shape[0]
+        cy = (cell // shape[0]) % shape[1]
+        cz = cell // (shape[0] * shape[1])
+        for s in range(start, stop):
+            f = owners[order[s]]
+            for t in range(s + 1, stop):
+                g = owners[order[t]]
+                apart = False
+                for ax in range(3):
+                    if lo[f, ax] > hi[g, ax] or lo[g, ax] > hi[f, ax]:
+                        apart = True
+                if apart:
+                    continue
+                # the pair is tested in the cell of its boxes' overlap's lowest corner only
+                if (
+                    max(first[f, 0], first[g, 0]) != cx
+                    or max(first[f, 1], first[g, 1]) != cy
+                    or max(first[f, 2], first[g, 2]) != cz
+                ):
+                    continue
+                shared = False
+                for i in range(3):
+                    for j in range(3):
+                        if faces[f, i] == faces[g, j]:
+                            shared = True
+                if shared:
+                    continue
+                if _triangles_cross(nodes, faces[f], faces[g]):
+                    found.append((min(f, g), max(f, g)))
+        start = stop
+    for f in range(n):
+        if not big[f]:
+            continue
+        for g in range(n):
+            if g == f or (big[g] and g < f):  # a pair of big ones once
+                continue
+            apart = False
+            for ax in range(3):
+                if lo[f, ax] > hi[g, ax] or lo[g, ax] > hi[f, ax]:
+                    apart = True
+            if apart:
+                continue
+            shared = False
+            for i in range(3):
+                for j in range(3):
+                    if faces[f, i] == faces[g, j]:
+                        shared = True
+            if not shared and _triangles_cross(nodes, faces[f], faces[g]):
+                found.append((min(f, g), max(f, g)))
+    out = np.empty((len(found), 2), np.int64)
+    for i in range(len(found)):
+        out[i, 0], out[i, 1] = found[i]
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def count_crossings(nodes: np.ndarray, these: np.ndarray, others: np.ndarray) -> int:  # pragma: no cover - compiled
+    """How many pairs of a triangle of ``these`` (A, 3) and one of ``others`` (B, 3) node
+    indices over ``nodes`` (N, 3) that share no node cross each other (:func:`_triangles_cross`)."""
+    count = 0
+    for i in range(these.shape[0]):
+        f = these[i]
+        lo_f = np.minimum(np.minimum(nodes[f[0]], nodes[f[1]]), nodes[f[2]])
+        hi_f = np.maximum(np.maximum(nodes[f[0]], nodes[f[1]]), nodes[f[2]])
+        for j in range(others.shape[0]):
+            g = others[j]
+            apart = False
+            for ax in range(3):
+                lo_g = min(nodes[g[0], ax], nodes[g[1], ax], nodes[g[2], ax])
+                hi_g = max(nodes[g[0], ax], nodes[g[1], ax], nodes[g[2], ax])
+                if lo_g > hi_f[ax] or lo_f[ax] > hi_g:
+                    apart = True
+                    break
+            if apart:
+                continue
+            shared = False
+            for a in range(3):
+                for b in range(3):
+                    if f[a] == g[b]:
+                        shared = True
+            if not shared and _triangles_cross(nodes, f, g):
+                count += 1
+    return count

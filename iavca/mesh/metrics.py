@@ -216,3 +216,18 @@ def needle_elements(nodes: np.ndarray, tets: np.ndarray, min_altitude: float, mi
     if maybe.size:
         small[maybe[min_max_dihedral(nodes, tets, maybe)[0] < min_dihedral_rad]] = True
     return np.flatnonzero(small)
+
+
+def vertex_normals(nodes_mm: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(N, 3) area-weighted unit normals at the nodes of the triangles ``faces`` (K, 3) over
+    ``nodes_mm`` (N, 3) (outward for the boundary faces of positive tets); 0 at other nodes."""
+    nodes_mm = np.asarray(nodes_mm, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64)
+    p = nodes_mm[faces]
+    n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    corners = faces.T.ravel()  # corner 0 of every face, then corner 1, then corner 2
+    out = np.stack(
+        [np.bincount(corners, weights=np.tile(n[:, d], 3), minlength=len(nodes_mm)) for d in range(3)], axis=1
+    )
+    length = np.linalg.norm(out, axis=1, keepdims=True)
+    return np.divide(out, length, out=np.zeros_like(out), where=length > 0)

@@ -7,7 +7,8 @@ into the other without any element inverting: every element keeps a positive vol
 sheets of tissue occupy the same space. A finite-element solver does not see this as an error
 (there is no contact between parts of one mesh unless one is defined), so it is measured: the
 skin nodes that lie strictly inside an element of the same body (none at rest, a skin node
-being a corner of its own elements only).
+being a corner of its own elements only), and the pairs of skin triangles that cross each
+other (two sheets of skin passing through each other; none at rest).
 """
 
 from __future__ import annotations
@@ -23,6 +24,9 @@ EPS = 1e-9
 #: spread so far that the grid would have more than MAX_CELLS cells.
 CELL_MM = 10.0
 MAX_CELLS = 4_000_000
+#: A triangle whose box is longer than this many cells is not binned but tested against every
+#: other: a broken pose's few huge triangles would otherwise fill the whole grid each.
+BIG_CELLS = 4.0
 
 
 def skin_inside_body(model: FEModel, nodes_mm: np.ndarray | None = None) -> np.ndarray:
@@ -32,6 +36,37 @@ def skin_inside_body(model: FEModel, nodes_mm: np.ndarray | None = None) -> np.n
     nodes = np.ascontiguousarray(model.nodes_mm if nodes_mm is None else nodes_mm, dtype=np.float64)
     skin = model.boundary_nodes
     return skin[points_strictly_inside(nodes[skin], nodes, model.tets)]
+
+
+def crossing_skin_faces(model: FEModel, nodes_mm: np.ndarray | None = None) -> np.ndarray:
+    """(K, 2) indices into ``model.boundary_faces`` of the pairs of skin triangles that cross
+    each other (an edge of one passes through the other; pairs sharing a node are not tested),
+    the nodes at ``nodes_mm`` (N, 3) mm (default: the model's own); each row ascending, rows in
+    ascending order. ~0.1 s at standard resolution (95,000 triangles)."""
+    nodes = np.ascontiguousarray(model.nodes_mm if nodes_mm is None else nodes_mm, dtype=np.float64)
+    return crossing_faces(nodes, model.boundary_faces)
+
+
+def crossing_faces(nodes_mm: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(K, 2) the pairs of ``faces`` (F, 3) over ``nodes_mm`` (N, 3) that cross each other
+    (:func:`iavca.mesh.kernels.crossing_triangle_pairs`, binned in a grid of ``CELL_MM`` cells,
+    or as large as 99 % of the triangles (so each spans a few cells), or larger where they
+    spread far, see ``MAX_CELLS``; the 1 % spanning more than ``BIG_CELLS`` cells are tested
+    against all), rows ascending and sorted."""
+    from .kernels import crossing_triangle_pairs
+
+    faces = np.ascontiguousarray(faces, dtype=np.int64)
+    if len(faces) < 2:
+        return np.zeros((0, 2), np.int64)
+    nodes = np.ascontiguousarray(nodes_mm, dtype=np.float64)
+    corners = nodes[faces.ravel()]
+    low, size = corners.min(axis=0), np.ptp(corners, axis=0)
+    extent = np.ptp(nodes[faces], axis=1).max(axis=1)  # (F,) each triangle's largest box side
+    cell_mm = max(CELL_MM, float(np.percentile(extent, 99)), float(np.prod(size) / MAX_CELLS) ** (1 / 3))
+    shape = np.floor(size / cell_mm).astype(np.int64) + 1
+    big = extent > BIG_CELLS * cell_mm
+    pairs = crossing_triangle_pairs(nodes, faces, low, cell_mm, shape, big)
+    return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
 
 
 def points_strictly_inside(points: np.ndarray, nodes_mm: np.ndarray, tets: np.ndarray) -> np.ndarray:

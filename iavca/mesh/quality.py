@@ -63,6 +63,10 @@ class QualityReport:
     min_altitude_mm: float = float("nan")
     median_altitude_mm: float = float("nan")
     altitudes_below_mm: Mapping[str, int] = field(default_factory=dict)
+    #: the body overlapping itself (:mod:`iavca.mesh.overlap`): skin nodes strictly inside one of
+    #: its elements and pairs of skin triangles crossing each other (both 0 for a sound mesh)
+    skin_nodes_inside_body: int = 0
+    skin_faces_crossing: int = 0
 
     @property
     def ok(self) -> bool:
@@ -94,6 +98,10 @@ class QualityReport:
             (
                 "elements with altitude < 0.1 / 0.5 / 1 mm",
                 " / ".join(f"{self.altitudes_below_mm.get(k, 0):,}" for k in ALTITUDE_BOUNDS_MM),
+            ),
+            (
+                "skin nodes inside the body / skin triangle pairs crossing",
+                f"{self.skin_nodes_inside_body:,} / {self.skin_faces_crossing:,}",
             ),
             ("volume", f"{self.volume_mm3 / 1e6:.4f} L"),
         ]
@@ -137,6 +145,8 @@ def element_shapes(nodes: np.ndarray, tets: np.ndarray) -> ElementShapes:
 
 def assess(model: FEModel, *, sj_threshold: float = SJ_THRESHOLD) -> QualityReport:
     """Compute every metric of ``model`` and summarise them in a :class:`QualityReport`."""
+    from .overlap import crossing_skin_faces, skin_inside_body
+
     shapes = element_shapes(model.nodes_mm, model.tets)
     vol, sj, dmin, dmax = shapes.volumes_mm3, shapes.scaled_jacobians, shapes.min_dihedral, shapes.max_dihedral
     ar = aspect_ratios(model.nodes_mm, model.tets)
@@ -161,6 +171,8 @@ def assess(model: FEModel, *, sj_threshold: float = SJ_THRESHOLD) -> QualityRepo
         min_altitude_mm=float(h.min()) if h.size else float("nan"),
         median_altitude_mm=float(np.median(h)) if h.size else float("nan"),
         altitudes_below_mm={k: int(np.count_nonzero(h < float(k))) for k in ALTITUDE_BOUNDS_MM},
+        skin_nodes_inside_body=int(skin_inside_body(model).size),
+        skin_faces_crossing=len(crossing_skin_faces(model)),
     )
 
 

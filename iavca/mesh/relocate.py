@@ -59,7 +59,7 @@ class Relocated:
     rounds: int
 
 
-def _shape(nodes: np.ndarray, tets: np.ndarray, a0: float, d0: float) -> tuple[np.ndarray, np.ndarray]:
+def star_shapes(nodes: np.ndarray, tets: np.ndarray, a0: float, d0: float) -> tuple[np.ndarray, np.ndarray]:
     """((..., E) q, (..., E) scaled Jacobian) of elements ``tets`` (E, 4) at positions ``nodes``
     (..., N, 3); q = min(altitude / a0, dihedral / d0, 1), negative when inverted."""
     p = np.moveaxis(nodes[..., tets, :], -2, 0)  # (4, ..., E, 3)
@@ -137,7 +137,7 @@ def relocate_needles(
         changed = False
         for v in candidates:
             star = tets[node_elements.of(v)]
-            q, sj = _shape(nodes, star, a0, d0)
+            q, sj = star_shapes(nodes, star, a0, d0)
             if q.min() >= 1.0:
                 continue
             worst = star[int(np.argmin(q))]
@@ -155,7 +155,7 @@ def relocate_needles(
             sub = np.searchsorted(local, star)
             pos = np.repeat(nodes[local][None], len(trials), axis=0)  # (T, L, 3) the star's nodes per trial
             pos[:, np.searchsorted(local, v)] = trials
-            pick = _best(*_shape(pos, sub, a0, d0), q, sj, keep)
+            pick = _best(*star_shapes(pos, sub, a0, d0), q, sj, keep)
             if pick is not None:
                 nodes[v] = trials[pick]
                 moved.add(int(v))

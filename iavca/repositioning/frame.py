@@ -52,7 +52,7 @@ class Laps:
         self._clock = time.perf_counter()
 
     def __call__(self, step: str) -> None:
-        """``step`` ended now."""
+        """``step`` ended now (a step run twice adds up)."""
         now = time.perf_counter()
-        self.seconds[step] = now - self._clock
+        self.seconds[step] = self.seconds.get(step, 0.0) + now - self._clock
         self._clock = now

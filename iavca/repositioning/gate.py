@@ -29,13 +29,16 @@ from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from ..anatomy.parts import Parts
 from ..mesh.contact import MARGIN_EDGES, BoneSurface, Obstacles
 from ..mesh.metrics import needle_elements
 from ..mesh.model import FEModel
+from ..mesh.overlap import crossing_faces
 from ..mesh.quality import scaled_jacobians
 from ..mesh.relocate import relocate_needles
+from ..mesh.selfcontact import SkinAndBones, SkinContact, overlapping_skin, uncross_skin
 from ..mesh.smoothing import mean_edge_lengths
 from ..mesh.topology import present
 from .frame import Frame, Laps, StepResult
@@ -46,6 +49,17 @@ from .settings import GateSettings
 from .volume import VolumeRestorer
 
 log = logging.getLogger(__name__)
+
+#: A skin contact round is kept when it leaves the share of elements below the assessor's
+#: threshold and the soft-tissue volume change within these targets (``targets.toml``), or
+#: within a slack of what they were: parting a fold squeezes its tissue (the Figure 9 bar at
+#: 150 deg, its joint 10 mm off the inner side: 99 skin nodes overlapping -> 0, the share below
+#: 0.2 4.95 -> 3.26 %, the soft volume +6.57 -> +6.68 %).
+SHARE_BELOW_TARGET, SHARE_BELOW_SLACK = 0.01, 0.001
+SOFT_VOLUME_TARGET, SOFT_VOLUME_SLACK = 0.03, 0.005
+#: The skin contact's obstacles reach this much beyond its zone of free nodes: a free skin node
+#: may end up in the elements next to it.
+ZONE_MARGIN = 1.25
 
 #: A step run by :meth:`Gate.holding_pushed`: given (K,) nodes to hold still, (N, 3) positions
 #: and what the step has to say (the volume restoration's zones, else ``()``).
@@ -265,23 +279,7 @@ class Gate:
                     pushed.size,
                 )
                 return RelaxTry(relaxed, pushed, False)
-        relaxed = self.repaired(relaxed, obstacles)
-        for rings in self.settings.undo_rings:
-            left = np.flatnonzero(relaxed.scaled_jacobians <= 0.0)
-            if not left.size:
-                break
-            back = self.model.nodes_within(self.model.tets[left], rings)
-            undone = relaxed.nodes_mm.copy()
-            undone[back] = frame.nodes_mm[back]
-            relaxed = self.repaired(self.moved(frame, undone), obstacles)
-            log.info(
-                "interior relaxation%s: %d elements left inverted; %d "
-                "nodes around them put back, repaired again: %d inverted",
-                how,
-                left.size,
-                back.size,
-                np.count_nonzero(relaxed.scaled_jacobians <= 0.0),
-            )
+        relaxed = self.repaired_or_undone(frame, relaxed, obstacles, f"interior relaxation{how}")
         pushed = self.pushed_into_bone(frame, relaxed)
         before, after = (np.count_nonzero(f.scaled_jacobians < threshold) for f in (frame, relaxed))
         inverted = np.count_nonzero(relaxed.scaled_jacobians <= 0.0)
@@ -297,6 +295,162 @@ class Gate:
             "kept" if kept else "dropped",
         )
         return RelaxTry(relaxed, pushed, kept)
+
+    def repaired_or_undone(self, frame: Frame, moved: Frame, obstacles: Obstacles, what: str) -> Frame:
+        """``moved`` (a relaxation of ``frame``) repaired (:meth:`repaired`, the bones as
+        ``obstacles``); around what that leaves inverted the nodes go back where they were in
+        ``frame``, ``undo_rings``, and it is repaired again; logged as ``what``."""
+        out = self.repaired(moved, obstacles)
+        for rings in self.settings.undo_rings:
+            left = np.flatnonzero(out.scaled_jacobians <= 0.0)
+            if not left.size:
+                break
+            back = self.model.nodes_within(self.model.tets[left], rings)
+            undone = out.nodes_mm.copy()
+            undone[back] = frame.nodes_mm[back]
+            out = self.repaired(self.moved(frame, undone), obstacles)
+            log.info(
+                "%s: %d elements left inverted; %d nodes around them put back, repaired again: %d inverted",
+                what,
+                left.size,
+                back.size,
+                np.count_nonzero(out.scaled_jacobians <= 0.0),
+            )
+        return out
+
+    def separate_skin(self, frame: Frame) -> StepResult:
+        """The skin kept out of the body (:mod:`iavca.mesh.selfcontact`). While skin nodes lie
+        inside the body or on skin triangles crossing others (:func:`overlapping_skin`), the
+        soft tissue within ``skin_contact_zone_mm`` of them relaxes as rigidly as possible with
+        the skin as an obstacle for itself and what that inverts is repaired
+        (:meth:`_separated`, through :meth:`holding_pushed`), kept if it leaves fewer such nodes
+        and :meth:`_within_targets`; then the skin triangles still crossing are uncrossed node
+        by node (:meth:`uncrossed`: a pinched crease the planes cannot part). Up to
+        ``skin_contact_rounds`` rounds; none when more than ``skin_contact_max_nodes`` skin nodes
+        overlap (logged). Not kept when nothing overlaps."""
+        s, current = self.settings, frame
+        for _ in range(s.skin_contact_rounds):
+            offenders = overlapping_skin(self.model, current.nodes_mm)
+            if not offenders.size:
+                break
+            if offenders.size > s.skin_contact_max_nodes:
+                log.warning(
+                    "skin contact: %d skin nodes overlapping, more than the %d the relaxation holds: left as they are",
+                    offenders.size,
+                    s.skin_contact_max_nodes,
+                )
+                break
+            start = current
+
+            def separate(hold: np.ndarray) -> tuple[np.ndarray, tuple]:
+                return self._separated(start, offenders, hold).nodes_mm, ()
+
+            result = self.holding_pushed(separate, start, "the skin contact")
+            left = overlapping_skin(self.model, result.frame.nodes_mm)
+            kept = result.kept and left.size < offenders.size and self._within_targets(result.frame, start)
+            log.info(
+                "skin contact: %d skin nodes overlapping -> %d (%s)",
+                offenders.size,
+                left.size,
+                "kept" if kept else "dropped",
+            )
+            current = self.uncrossed(result.frame if kept else current)
+            if not kept:
+                break
+        return StepResult(current, current is not frame)
+
+    def uncrossed(self, frame: Frame) -> Frame:
+        """``frame`` with the skin triangles that cross each other uncrossed node by node
+        (:func:`~iavca.mesh.selfcontact.uncross_skin`: soft nodes, each within its mean edge
+        length, keeping the needle bounds; :meth:`holding_pushed`), or ``frame`` itself when
+        none cross, more than ``skin_uncross_max_pairs`` do (logged) or that is not kept."""
+        s = self.settings
+        crossing = len(crossing_faces(frame.nodes_mm, self.model.boundary_faces))
+        if not crossing or crossing > s.skin_uncross_max_pairs:
+            if crossing:
+                log.warning(
+                    "skin contact: %d skin triangle pairs crossing, more than %d: not uncrossed",
+                    crossing,
+                    s.skin_uncross_max_pairs,
+                )
+            return frame
+        soft = ~self.parts.segmentation.node_is_bone
+
+        def uncross(hold: np.ndarray) -> tuple[np.ndarray, tuple]:
+            movable = soft.copy()
+            movable[hold] = False
+            done = uncross_skin(
+                frame.nodes_mm,
+                self.model.boundary_faces,
+                self.model.tets,
+                self.model.node_elements,
+                movable,
+                self.edges_mm_,
+                min_altitude_mm=s.needle_altitude_mm,
+                min_dihedral_deg=s.needle_dihedral_deg,
+            )
+            return done.nodes_mm, ()
+
+        result = self.holding_pushed(uncross, frame, "the skin uncrossing")
+        return result.frame if result.kept else frame
+
+    def _within_targets(self, after: Frame, before: Frame) -> bool:
+        """Whether ``after`` has no element inverted, its share below the assessor's threshold
+        within the target (1 %) or ``SHARE_BELOW_SLACK`` of ``before``'s, and its soft-tissue
+        volume change within the target (3 %) or ``SOFT_VOLUME_SLACK`` of ``before``'s."""
+        if np.any(after.scaled_jacobians <= 0.0):
+            return False
+        threshold, assessor = self.assessor.sj_threshold, self.assessor
+        poor = [
+            np.count_nonzero(f.scaled_jacobians < threshold) / max(self.model.n_elements, 1) for f in (after, before)
+        ]
+        volume = [abs(assessor.soft_volume_change(f.shapes)) for f in (after, before)]
+        return poor[0] <= max(SHARE_BELOW_TARGET, poor[1] + SHARE_BELOW_SLACK) and volume[0] <= max(
+            SOFT_VOLUME_TARGET, volume[1] + SOFT_VOLUME_SLACK
+        )
+
+    def _separated(self, frame: Frame, offenders: np.ndarray, hold: np.ndarray) -> Frame:
+        """One relaxation of :meth:`separate_skin` around ``offenders`` (K,), ``hold`` (H,)
+        kept still, its repair and the smoothing pass over the nodes it frees (parting a fold
+        squeezes the elements there: female_small's small sitting, 1.51 % below 0.2 before,
+        1.69 % after the repair)."""
+        s, model, x = self.settings, self.model, frame.nodes_mm
+        tree = cKDTree(x)
+
+        def within(radius_mm: float) -> np.ndarray:
+            mask = np.zeros(model.n_nodes, bool)
+            mask[np.concatenate(tree.query_ball_point(x[offenders], radius_mm)).astype(np.int64)] = True
+            return mask
+
+        free = within(s.skin_contact_zone_mm) & ~self.parts.segmentation.node_is_bone
+        free[hold] = False
+        wide = within(ZONE_MARGIN * s.skin_contact_zone_mm)  # where the free nodes' skin can end up
+        skin, faces = model.boundary_nodes, model.boundary_faces
+        contact = SkinContact(
+            faces[wide[faces].all(axis=1)],
+            skin[free[skin]],
+            model.tets[wide[model.tets].any(axis=1)],
+            s.skin_contact_gap_edges * self.edges_mm_,
+        )
+        bones = self.obstacles(frame)
+        both = SkinAndBones(contact, bones, model.on_boundary)
+        relaxed = self.moved(
+            frame, InteriorRelaxer.fit(model, free).relax(x, s.skin_contact_alternations, obstacles=both)
+        )
+        repaired = self.repaired_or_undone(frame, relaxed, bones, "skin contact")
+        still = ~free  # the smoothing pass over the zone only
+        still[hold] = True
+        return self.moved(
+            repaired,
+            improve_frame(
+                model.with_nodes(repaired.nodes_mm),
+                self.parts,
+                self.edges_mm_,
+                self.interfaces_,
+                hold=np.flatnonzero(still),
+                settings=s,
+            ),
+        )
 
     def optimize(self, frame: Frame) -> StepResult:
         """The elements below their aim (:attr:`optimize_target_`) optimized by the repair's

@@ -74,7 +74,8 @@ class FrameResult:
     #: how closely the bones follow the user's OpenSim model (None when the template drives)
     fidelity: Fidelity | None = None
     #: seconds per step of the frame: ``deform``, ``repair``, the finishing pass's ``relax``,
-    #: ``optimize``, ``volume`` and ``smooth`` (when they ran), ``needles``, ``assess``
+    #: ``optimize``, ``volume`` and ``smooth`` (when they ran), ``skin`` (the skin contact),
+    #: ``needles``, ``assess``
     step_seconds: Mapping[str, float] = field(default_factory=dict)
 
     @property
@@ -136,6 +137,7 @@ class Repositioner:
         warm_start: FrameResult | None = None,
         improve: bool = False,
         restore_volume: bool = True,
+        skin_contact: bool = True,
     ) -> FrameResult:
         """Reposition to model coordinate values (SI units, as :meth:`Skeleton.resolve`).
 
@@ -146,9 +148,12 @@ class Repositioner:
             :meth:`iavca.repositioning.gate.Gate.finish`): the soft tissue's interior relaxed,
             its poor elements optimized, its volume restored, then smoothed.
         :param restore_volume: with ``improve``, restore the volume (else only smooth).
+        :param skin_contact: keep the skin out of the body where it overlaps itself
+            (:meth:`iavca.repositioning.gate.Gate.separate_skin`, ~1-3 s at standard where a
+            walking or running frame's armpits overlap).
 
-        A finished pose (``improve``) also counts its skin nodes inside the body
-        (:mod:`iavca.mesh.overlap`, ``quality.skin_nodes_inside_body``; None for other frames).
+        Every frame counts its skin nodes inside the body and its crossing skin triangles
+        (:mod:`iavca.mesh.overlap`: ``quality.skin_nodes_inside_body``, ``skin_faces_crossing``).
         """
         start = time.perf_counter()
         lap = Laps()
@@ -171,14 +176,20 @@ class Repositioner:
             frame, smoothed, zones, bulge = finished.frame, finished.smoothed_nodes, finished.zones, finished.bulge_mm
             lap.seconds.update(finished.step_seconds)
             lap.restart()
+        if skin_contact:
+            frame = self.gate.separate_skin(frame).frame
+            lap("skin")
         frame = self.gate.lift_needles(frame).frame
         lap("needles")
+        if skin_contact:  # a needle's lift can make two skin triangles cross again
+            frame = self.gate.uncrossed(frame)
+            lap("skin")
         nodes = frame.nodes_mm
         if nodes is not deformed:  # how far the gate moved a skin node from where it was meant to be
             skin = self.model.boundary_nodes
             meant = deformed[skin] if bulge is None else deformed[skin] + bulge[skin]
             skin_moved = float(np.linalg.norm(nodes[skin] - meant, axis=1).max())
-        quality = self.assessor.assess(nodes, transforms, shapes=frame.shapes, overlap=improve)
+        quality = self.assessor.assess(nodes, transforms, shapes=frame.shapes, overlap=True)
         if quality.n_inverted:
             log.warning("%s: %d inverted elements remain after repair", name or "frame", quality.n_inverted)
         fidelity = None if self.bone_fits is None else measure(self.bone_fits, self.driver, driven, nodes)
@@ -198,7 +209,14 @@ class Repositioner:
         )
 
     def poses(
-        self, frames_si, names, *, workers: int = 1, improve: bool = False, restore_volume: bool = True
+        self,
+        frames_si,
+        names,
+        *,
+        workers: int = 1,
+        improve: bool = False,
+        restore_volume: bool = True,
+        skin_contact: bool = True,
     ) -> Iterator[FrameResult]:
         """:meth:`pose` of each frame of a motion, in order (``frames_si``: coordinate values
         per frame, ``names`` one per frame), each repair started from the previous frame's.
@@ -206,23 +224,37 @@ class Repositioner:
         :param workers: forked processes sharing the frames (:func:`iavca.repositioning.interleave.interleaved`):
             worker ``w`` of ``W`` takes frames ``w, w + W, ...``, each repair then starting
             from the frame ``W`` before (results depend on ``W`` within the repair's bounds).
-        :param improve: as :meth:`pose`'s, for every frame (and ``restore_volume``).
+        :param improve: as :meth:`pose`'s, for every frame (and ``restore_volume``, ``skin_contact``).
         """
         from functools import partial
 
         from .interleave import interleaved
 
         return interleaved(
-            partial(self._chain, improve=improve, restore_volume=restore_volume), list(zip(frames_si, names)), workers
+            partial(self._chain, improve=improve, restore_volume=restore_volume, skin_contact=skin_contact),
+            list(zip(frames_si, names)),
+            workers,
         )
 
     def _chain(
-        self, frames: list[tuple[dict, str]], *, improve: bool = False, restore_volume: bool = True
+        self,
+        frames: list[tuple[dict, str]],
+        *,
+        improve: bool = False,
+        restore_volume: bool = True,
+        skin_contact: bool = True,
     ) -> Iterator[FrameResult]:
         """:meth:`pose` of each (values, name) in turn, each warm-started from the last."""
         previous = None
         for values, name in frames:
-            previous = self.pose(values, name, warm_start=previous, improve=improve, restore_volume=restore_volume)
+            previous = self.pose(
+                values,
+                name,
+                warm_start=previous,
+                improve=improve,
+                restore_volume=restore_volume,
+                skin_contact=skin_contact,
+            )
             yield previous
 
 
@@ -448,6 +480,7 @@ def reposition(
     workdir: str | Path | None = None,
     workers: int = 1,
     restore_volume: bool = True,
+    skin_contact: bool = True,
 ) -> list[FrameResult]:
     """Reposition an avatar to one pose or through a motion, in one call (:func:`prepare`, then
     :meth:`Repositioner.poses`; use those to stream a long motion instead of keeping it).
@@ -467,6 +500,7 @@ def reposition(
     :param improve: end each frame's quality gate with the finishing pass, the soft-tissue
         volume restored and the smoothing pass (default: for a pose, not for a motion).
     :param restore_volume: with the finishing pass, restore the volume (else only smooth).
+    :param skin_contact: keep the skin out of the body where it overlaps itself (:meth:`Repositioner.pose`).
     :param workdir: where the scaled skeleton is written (default: a temporary directory,
         removed afterwards).
     :returns: one :class:`FrameResult` per frame: node positions (N, 3) mm and quality.
@@ -514,5 +548,6 @@ def reposition(
                 workers=workers,
                 improve=improves(motion is not None, improve),
                 restore_volume=restore_volume,
+                skin_contact=skin_contact,
             )
         )

@@ -122,10 +122,12 @@ class PoseQuality:
     soft_volume_change: float
     bone_rigidity_error_mm: float
     label_volume_change: Mapping[str, float]
-    #: skin nodes strictly inside another element of the body (:func:`iavca.mesh.overlap.skin_inside_body`),
-    #: or None where not measured (a motion's frames without the finishing pass: ~0.2 s at standard resolution,
-    #: more than a motion's frame takes)
+    #: skin nodes strictly inside another element of the body (:func:`iavca.mesh.overlap.skin_inside_body`,
+    #: ~0.3 s at standard resolution), or None where not measured
     skin_nodes_inside_body: int | None = None
+    #: pairs of skin triangles that cross each other (:func:`iavca.mesh.overlap.crossing_skin_faces`,
+    #: ~0.1 s at standard resolution), or None where not measured
+    skin_faces_crossing: int | None = None
     #: where they are: how many per transition region (e.g. ``Hip_R``) or, outside the regions,
     #: per segment (e.g. ``thorax``), most first; None where not measured
     skin_inside_body_where: Mapping[str, int] | None = None
@@ -304,10 +306,11 @@ class PoseAssessor:
         """Compare the deformed node positions (N, 3) with the rest pose.
 
         :param shapes: their :meth:`shapes` (or :meth:`moved`), if known.
-        :param overlap: also count the skin nodes inside the body (:mod:`iavca.mesh.overlap`; ~0.2 s
-            at standard resolution), else ``skin_nodes_inside_body`` is None.
+        :param overlap: also count the skin nodes inside the body and the skin triangles crossing
+            each other (:mod:`iavca.mesh.overlap`; ~0.4 s at standard resolution), else
+            ``skin_nodes_inside_body`` and ``skin_faces_crossing`` are None.
         """
-        from ..mesh.overlap import skin_inside_body
+        from ..mesh.overlap import crossing_skin_faces, skin_inside_body
 
         bone = self.segmentation.node_is_bone
         shapes = self.shapes(deformed_mm, transforms) if shapes is None else shapes
@@ -316,7 +319,6 @@ class PoseAssessor:
         rest = self.rest_shapes
         # the unchanged elements keep their rest volumes and shapes: only the changed ones add a difference
         grown = vol[changed] - rest.volumes_mm3[changed]
-        v0, v1 = self._rest_soft_mm3, self._rest_soft_mm3 + float(grown[self.soft_tets[changed]].sum())
         per_label = self._rest_per_label + np.bincount(
             self.rest.label_index[changed], weights=grown, minlength=len(self._rest_per_label)
         )
@@ -329,6 +331,7 @@ class PoseAssessor:
         degenerate = int(was_degenerate.sum() - was_degenerate[changed].sum() + degenerate_elements(sj[changed]).sum())
         sj_min, sj_p1 = low_percentiles(sj, [0.0, 1.0], self._low_sj) if sj.size else (np.nan, np.nan)
         inside = skin_inside_body(self.rest, deformed_mm) if overlap else None
+        crossing = crossing_skin_faces(self.rest, deformed_mm) if overlap else None
         altitude = self._altitudes(deformed_mm, changed)
         return PoseQuality(
             n_inverted=inverted,
@@ -340,13 +343,22 @@ class PoseAssessor:
             if sj.size
             else float("nan"),
             soft_nodes_inside_bone=self.bone_test.count(deformed_mm, transforms, rigid),
-            soft_volume_change=float(v1 / v0 - 1.0) if v0 else 0.0,
+            soft_volume_change=self.soft_volume_change(shapes),
             bone_rigidity_error_mm=float(deviation[bone].max()) if bone.any() else 0.0,
             label_volume_change={k: (a[k] / b[k] - 1.0 if b[k] else 0.0) for k in b},
             skin_nodes_inside_body=None if inside is None else int(inside.size),
             skin_inside_body_where=None if inside is None else self._where(inside),
+            skin_faces_crossing=None if crossing is None else len(crossing),
             **altitude,
         )
+
+    def soft_volume_change(self, shapes: PoseShapes) -> float:
+        """The soft tissue's volume in a pose of ``shapes`` relative to rest, minus 1 (only the
+        changed elements differ from their rest volumes)."""
+        changed = shapes.changed
+        grown = shapes.volumes_mm3[changed] - self.rest_shapes.volumes_mm3[changed]
+        v0 = self._rest_soft_mm3
+        return float(grown[self.soft_tets[changed]].sum() / v0) if v0 else 0.0
 
     def _where(self, nodes: np.ndarray) -> dict[str, int]:
         """{transition region or segment name: how many of ``nodes`` (K,)}, most first: a node

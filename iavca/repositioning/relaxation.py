@@ -49,7 +49,7 @@ import scipy.sparse as sp
 
 from ..anatomy.weights import assemble_stiffness, barycentric_gradients
 from ..mesh import kernels
-from ..mesh.contact import Obstacles
+from ..mesh.contact import ContactObstacles
 from ..mesh.factor import Factor, InverseBlock, spd_factor
 from ..mesh.model import FEModel
 
@@ -111,12 +111,13 @@ class InteriorRelaxer:
         return cls(tets, grads, volumes, moving, staying, factor, rows[:, staying].tocsr(), scatter)
 
     def relax(
-        self, nodes_mm: np.ndarray, iterations: int = ITERATIONS, obstacles: Obstacles | None = None
+        self, nodes_mm: np.ndarray, iterations: int = ITERATIONS, obstacles: ContactObstacles | None = None
     ) -> np.ndarray:
         """(N, 3) ``nodes_mm`` with the free nodes moved to lower the as-rigid-as-possible
         energy, ``iterations`` alternations; fixed nodes are returned exactly as given. With
-        ``obstacles`` (the posed bones, :mod:`iavca.mesh.contact`) no free node ends inside a bone
-        that was not there at the start (within ``MAX_CONTACTS``; see the module docstring)."""
+        ``obstacles`` (the posed bones, :mod:`iavca.mesh.contact`, or the skin for itself,
+        :mod:`iavca.mesh.selfcontact`) no free node ends inside one that was not there at the
+        start (within ``MAX_CONTACTS``; see the module docstring)."""
         x = np.array(nodes_mm, float)
         if not self.free.size:
             return x
@@ -135,7 +136,7 @@ class InteriorRelaxer:
             if k >= iterations - 1 and not added:
                 break
         if contacts is not None:
-            log.info("interior relaxation: %d contacts with the bones, %d alternations", contacts.nodes.size, k + 1)
+            log.info("interior relaxation: %d contacts, %d alternations", contacts.nodes.size, k + 1)
         return x
 
 
@@ -144,7 +145,7 @@ class _Contacts:
     ``nodes`` (C,) the nodes in contact, ``inverse`` the block of ``K^-1`` at their rows
     (:class:`iavca.mesh.factor.InverseBlock`)."""
 
-    def __init__(self, relaxer: InteriorRelaxer, obstacles: Obstacles, start_mm: np.ndarray):
+    def __init__(self, relaxer: InteriorRelaxer, obstacles: ContactObstacles, start_mm: np.ndarray):
         self.relaxer, self.obstacles = relaxer, obstacles
         self.position = np.full(len(start_mm), -1, np.int64)  # node -> row among the free nodes
         self.position[relaxer.free] = np.arange(relaxer.free.size)

@@ -91,6 +91,27 @@ class GateSettings:
     improve_edges: float = 1.0
     improve_skin_edges: float = 0.25
 
+    # -- skin-to-skin contact (every frame) -------------------------------------------------------
+    #: the soft tissue within this distance (mm) of the skin nodes inside the body relaxes with
+    #: the skin as an obstacle for itself (:meth:`iavca.repositioning.gate.Gate.separate_skin`;
+    #: a fold's tissue gives way over a few centimetres)
+    skin_contact_zone_mm: float = 40.0
+    #: at most this many such relaxations, each around what the one before left inside
+    skin_contact_rounds: int = 3
+    #: rotation / position alternations of each (more while new contacts appear, see
+    #: :mod:`iavca.repositioning.relaxation`): male_average's standard walking, 548 skin nodes
+    #: overlapping, left 13 after 1 or 3 alternations, 35 after 5, 41 after 10 (the relaxation
+    #: of the free skin itself makes new overlaps), 2.5 s against 4.7 s
+    skin_contact_alternations: int = 1
+    #: the two sides of a fold are kept this many mean edge lengths apart (~0.4 mm at standard)
+    skin_contact_gap_edges: float = 0.1
+    #: a frame with more skin nodes overlapping than the relaxation holds contacts
+    #: (``relaxation.MAX_CONTACTS``) is not relaxed for them (a deep squat's 5,455: the relaxation
+    #: left 4,459 and pushed 637 soft nodes into bone in 85 s), and one with more skin triangle
+    #: pairs crossing than this is not uncrossed (the squat's 1,608: 1,382 left after 60 s)
+    skin_contact_max_nodes: int = 1000
+    skin_uncross_max_pairs: int = 300
+
     # -- the needle relocation (every frame) ---------------------------------------------------
     #: the elements below either bound (an explicit solver's time step: smallest altitude over
     #: the wave speed; 0.3 mm is ~0.2 us in soft tissue) have their soft nodes relocated

@@ -35,6 +35,7 @@ import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from ..anatomy.segmentation import Segmentation
+from ..mesh.metrics import vertex_normals
 from ..mesh.model import FEModel
 from ..mesh.quality import volumes_and_scaled_jacobians
 from ..mesh.topology import readonly
@@ -108,18 +109,6 @@ class Restored:
 
     nodes_mm: np.ndarray
     zones: tuple[ZoneChange, ...]
-
-
-def skin_normals(nodes_mm: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(N, 3) area-weighted unit normals at the nodes of the triangles ``faces`` (K, 3)
-    (outward for the boundary faces of positive tets); 0 at other nodes."""
-    p = nodes_mm[faces]
-    n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
-    out = np.zeros_like(nodes_mm, dtype=np.float64)
-    for corner in range(3):
-        np.add.at(out, faces[:, corner], n)
-    length = np.linalg.norm(out, axis=1, keepdims=True)
-    return np.divide(out, length, out=np.zeros_like(out), where=length > 0)
 
 
 def _edges(model: FEModel) -> sp.csr_matrix:
@@ -212,7 +201,7 @@ class VolumeRestorer:
         """
         out = np.array(nodes_mm, dtype=np.float64)
         sj = np.asarray(sj, dtype=np.float64)  # the guard compares with these, whatever earlier regions did
-        normals = skin_normals(out, self.faces)
+        normals = vertex_normals(out, self.faces)
         held = self.bone.copy()
         held[self.tets[sj < HOLD_SJ]] = True
         if hold is not None:

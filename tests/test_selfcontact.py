@@ -1,0 +1,181 @@
+"""Skin-to-skin contact: crossing skin triangles found (iavca.mesh.overlap), the skin kept out of
+the body by the relaxation (iavca.mesh.selfcontact, Gate.separate_skin) and crossings mended
+node by node (uncross_skin)."""
+
+from __future__ import annotations
+
+from types import MappingProxyType
+
+import numpy as np
+import pytest
+from conftest import block_mesh
+
+from iavca.anatomy.parts import Parts
+from iavca.examples import figure9
+from iavca.mesh import kernels
+from iavca.mesh.model import FEModel
+from iavca.mesh.overlap import crossing_faces, crossing_skin_faces, skin_inside_body
+from iavca.mesh.quality import assess, scaled_jacobians
+from iavca.mesh.selfcontact import overlapping_skin, uncross_skin
+from iavca.plugins import create_deformer
+from iavca.repositioning.frame import Frame
+from iavca.repositioning.gate import Gate
+from iavca.repositioning.pose_quality import PoseAssessor
+from iavca.repositioning.relaxation import InteriorRelaxer
+
+
+def _crossing_exhaustively(nodes: np.ndarray, faces: np.ndarray) -> set[tuple[int, int]]:
+    """Every pair of triangles sharing no node tested by the narrow phase alone."""
+    out = set()
+    for i in range(len(faces)):
+        for j in range(i + 1, len(faces)):
+            if not set(faces[i]) & set(faces[j]) and kernels._triangles_cross(nodes, faces[i], faces[j]):
+                out.add((i, j))
+    return out
+
+
+def test_two_triangles_crossing_are_found_and_touching_or_apart_ones_are_not():
+    nodes = np.array(
+        [[0.0, 0.0, 0.0], [10.0, 0.0, 0.0], [0.0, 10.0, 0.0], [2.0, 2.0, -3.0], [3.0, 2.0, 4.0], [2.0, 3.0, 4.0]]
+    )
+    assert crossing_faces(nodes, np.array([[0, 1, 2], [3, 4, 5]])).tolist() == [[0, 1]]
+    apart = nodes.copy()
+    apart[3:, 2] += 5.0  # the second triangle lifted clear of the first's plane
+    assert crossing_faces(apart, np.array([[0, 1, 2], [3, 4, 5]])).size == 0
+    # sharing a corner: not a crossing, whatever the rest does (a folded pair of neighbours)
+    assert crossing_faces(nodes, np.array([[0, 1, 2], [0, 4, 5]])).size == 0
+
+
+def test_the_binned_search_finds_what_an_exhaustive_one_finds_also_with_huge_triangles():
+    """Random triangles of a few millimetres in a 60 mm box, plus three spanning the box (a
+    broken pose's: tested against all, not binned): the same pairs as testing every pair."""
+    rng = np.random.default_rng(3)
+    centres = rng.uniform(0.0, 60.0, (300, 1, 3))
+    nodes = (centres + rng.normal(0.0, 4.0, (300, 3, 3))).reshape(-1, 3)
+    faces = np.arange(900).reshape(300, 3)
+    huge = rng.uniform(-20.0, 80.0, (9, 3))
+    nodes, faces = np.vstack([nodes, huge]), np.vstack([faces, 900 + np.arange(9).reshape(3, 3)])
+    found = crossing_faces(nodes, faces)
+    expected = _crossing_exhaustively(nodes, faces)
+    assert len(expected) > 50 and any(j >= 300 for _, j in expected)
+    assert set(map(tuple, found.tolist())) == expected and np.all(found[:, 0] < found[:, 1])
+
+
+def _two_blocks(shift_mm: float) -> tuple[FEModel, np.ndarray]:
+    """Two 20 mm blocks 30 mm apart along x at rest, the second moved ``shift_mm`` along -x."""
+    xyz, tets = block_mesh(2, spacing=10.0)
+    model = FEModel.from_arrays(np.vstack([xyz, xyz + [30.0, 0.0, 0.0]]), np.vstack([tets, tets + len(xyz)]))
+    moved = model.nodes_mm.copy()
+    moved[len(xyz) :] += [-shift_mm, 3.7, 2.9]
+    return model, moved
+
+
+def test_the_quality_report_counts_the_body_overlapping_itself():
+    model, moved = _two_blocks(13.3)  # 3.3 mm into each other
+    apart = assess(model)
+    assert (apart.skin_nodes_inside_body, apart.skin_faces_crossing) == (0, 0)
+    report = assess(model.with_nodes(moved))
+    assert report.skin_nodes_inside_body == skin_inside_body(model, moved).size == 8
+    assert report.skin_faces_crossing == len(crossing_skin_faces(model, moved)) > 0
+    assert "skin nodes inside the body / skin triangle pairs crossing" in report.format_table()
+
+
+def test_uncrossing_moves_the_corners_of_a_shallow_overlap_apart_without_inverting():
+    """Two blocks 1 mm into each other: the corners of their facing sides move (each within
+    its bound) until no skin triangle crosses another and no skin node is inside the other
+    block; every element keeps a positive shape."""
+    model, moved = _two_blocks(11.0)
+    assert len(crossing_skin_faces(model, moved)) and skin_inside_body(model, moved).size
+    done = uncross_skin(
+        moved,
+        model.boundary_faces,
+        model.tets,
+        model.node_elements,
+        np.ones(model.n_nodes, bool),
+        np.full(model.n_nodes, 5.0),
+        min_altitude_mm=0.3,
+        min_dihedral_deg=2.0,
+    )
+    assert done.crossing_before > 0 and done.crossing_after == 0 and done.moved_nodes > 0
+    assert len(crossing_skin_faces(model, done.nodes_mm)) == 0 and skin_inside_body(model, done.nodes_mm).size == 0
+    assert np.linalg.norm(done.nodes_mm - moved, axis=1).max() <= 5.0 + 1e-9
+    assert scaled_jacobians(done.nodes_mm, model.tets).min() > 0.0
+
+
+@pytest.fixture(scope="module")
+def folded_bar():
+    """The report's Figure 9 bar bent to 150 deg by dual-quaternion skinning and repaired, its
+    joint 5 mm off the bar's axis towards the inside of the bend: the inner sides of the two
+    arms sink into each other (the gate, its assessor and the repaired frame)."""
+    bar = figure9.build()
+    model = bar.model.with_nodes(bar.model.nodes_mm - [0.0, 5.0, 0.0])
+    seg = bar.segmentation
+    parts = Parts(
+        seg.element_part,
+        tuple(seg.part_names[k] for k in sorted(seg.part_names)),
+        MappingProxyType({}),
+        seg,
+        np.where(seg.element_part == 2, 0, -1),  # the transitional part is the joint's band
+    )
+    assessor = PoseAssessor.fit(model, seg)
+    gate = Gate.fit(model, parts, assessor)
+    transforms = figure9.bend(150.0)
+    deformed = create_deformer("dqs").fit(model, seg, bar.rig).deform(transforms)
+    frame = Frame(deformed, assessor.shapes(deformed, transforms), transforms)
+    repaired = gate.repair(frame)
+    return gate, assessor, Frame(repaired, assessor.shapes(repaired, transforms), transforms)
+
+
+def test_a_bar_bent_onto_itself_overlaps_and_the_relaxation_alone_does_not_part_it(folded_bar):
+    gate, _, frame = folded_bar
+    model = gate.model
+    assert np.all(frame.scaled_jacobians > 0.0)
+    assert skin_inside_body(model, frame.nodes_mm).size > 50 and len(crossing_skin_faces(model, frame.nodes_mm)) > 100
+    soft = ~gate.parts.segmentation.node_is_bone
+    relaxed = InteriorRelaxer.fit(model, soft).relax(frame.nodes_mm, obstacles=gate.obstacles(frame))
+    assert skin_inside_body(model, relaxed).size > 50  # without the skin as an obstacle it stays
+
+
+def test_the_skin_contact_parts_the_fold_and_keeps_every_other_target(folded_bar):
+    gate, assessor, frame = folded_bar
+    result = gate.separate_skin(frame)
+    assert result.kept
+    q = assessor.assess(result.frame.nodes_mm, frame.transforms, shapes=result.frame.shapes, overlap=True)
+    assert (q.skin_nodes_inside_body, q.skin_faces_crossing) == (0, 0)
+    assert overlapping_skin(gate.model, result.frame.nodes_mm).size == 0
+    before = assessor.assess(frame.nodes_mm, frame.transforms, shapes=frame.shapes)
+    assert q.n_inverted == 0 and q.soft_nodes_inside_bone == 0
+    assert q.share_sj_below_threshold <= before.share_sj_below_threshold + 0.001
+    assert abs(q.soft_volume_change) <= 0.03 < abs(before.soft_volume_change)  # the skinned fold was +4.3 %
+    assert q.bone_rigidity_error_mm < 1e-9
+
+
+def test_nothing_overlapping_is_left_as_it_is(folded_bar):
+    gate, assessor, _ = folded_bar
+    rest = gate.model.nodes_mm
+    transforms = figure9.bend(0.0)
+    frame = Frame(rest, assessor.shapes(rest, transforms), transforms)
+    result = gate.separate_skin(frame)
+    assert not result.kept and result.frame is frame
+
+
+def test_a_small_sitting_ends_with_no_skin_in_the_body_and_the_flag_leaves_it_out(tmp_path):
+    """female_small (small) sitting, the finishing pass as for any pose: with the skin contact
+    no skin node inside the body and no skin triangles crossing (174 skin nodes overlapping
+    before it), every other target as without it; without it (``skin_contact=False``) they stay."""
+    from iavca.avatars.make import make
+    from iavca.repositioning.pipeline import pose_frames, prepare
+
+    rep = prepare(make(preset="female_small", resolution="small"), tmp_path)
+    values = pose_frames(rep.skeleton, "sitting")[1][0].values
+    without = rep.pose(values, "sitting", improve=True, skin_contact=False)
+    parted = rep.pose(values, "sitting", improve=True)
+    assert without.quality.skin_nodes_inside_body > 20 and without.quality.skin_faces_crossing > 20
+    assert "skin" not in without.step_seconds and "skin" in parted.step_seconds
+    q = parted.quality
+    assert (q.skin_nodes_inside_body, q.skin_faces_crossing) == (0, 0)
+    assert q.n_inverted == 0 and q.soft_nodes_inside_bone == 0 and abs(q.soft_volume_change) <= 0.03
+    assert q.share_sj_below_threshold <= without.quality.share_sj_below_threshold + 0.001
+    assert q.min_altitude_mm >= 0.3 and q.min_dihedral_deg >= 2.0
+    bone = rep.parts.segmentation.node_is_bone
+    np.testing.assert_array_equal(parted.nodes_mm[bone], without.nodes_mm[bone])
