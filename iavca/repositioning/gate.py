@@ -327,14 +327,14 @@ class Gate:
         and :meth:`_within_targets`; then the skin triangles still crossing are uncrossed node
         by node (:meth:`uncrossed`: a pinched crease the planes cannot part). Up to
         ``skin_contact_rounds`` rounds; none when more than ``skin_contact_max_nodes`` skin nodes
-        overlap (logged). Not kept when nothing overlaps."""
+        overlap (logged; the record counts them). Not kept when nothing overlaps."""
         s, current = self.settings, frame
         for _ in range(s.skin_contact_rounds):
             offenders = overlapping_skin(self.model, current.nodes_mm)
             if not offenders.size:
                 break
             if offenders.size > s.skin_contact_max_nodes:
-                log.warning(
+                log.info(
                     "skin contact: %d skin nodes overlapping, more than the %d the relaxation holds: left as they are",
                     offenders.size,
                     s.skin_contact_max_nodes,
@@ -363,12 +363,13 @@ class Gate:
         """``frame`` with the skin triangles that cross each other uncrossed node by node
         (:func:`~iavca.mesh.selfcontact.uncross_skin`: soft nodes, each within its mean edge
         length, keeping the needle bounds; :meth:`holding_pushed`), or ``frame`` itself when
-        none cross, more than ``skin_uncross_max_pairs`` do (logged) or that is not kept."""
+        none cross, more than ``skin_uncross_max_pairs`` do (logged; the record counts them) or
+        that is not kept."""
         s = self.settings
         crossing = len(crossing_faces(frame.nodes_mm, self.model.boundary_faces))
         if not crossing or crossing > s.skin_uncross_max_pairs:
             if crossing:
-                log.warning(
+                log.info(
                     "skin contact: %d skin triangle pairs crossing, more than %d: not uncrossed",
                     crossing,
                     s.skin_uncross_max_pairs,
