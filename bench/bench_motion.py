@@ -3,7 +3,7 @@
 for, XDMF series and quality report written; prints the stage times and per-frame figures.
 
     .venv/bin/python bench/bench_motion.py [--preset male_average] [--frames 100] [--resolution standard]
-        [--workers N] [--no-skin-contact]
+        [--workers N] [--skin-contact]
 """
 
 from __future__ import annotations
@@ -25,7 +25,9 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=100)
     ap.add_argument("--resolution", default="standard")
     ap.add_argument("--workers", type=int, default=1, help="worker processes (default 1, as iavca repose)")
-    ap.add_argument("--no-skin-contact", action="store_true", help="as iavca repose --no-skin-contact")
+    ap.add_argument(
+        "--skin-contact", action="store_true", help="as iavca repose --skin-contact (frames skip it by default)"
+    )
     args = ap.parse_args()
     walking = Path(__file__).resolve().parents[1] / "skeletons" / "poses" / "walking.mot"
     span = float(read_motion(walking).times_s[-1])
@@ -48,7 +50,7 @@ def main() -> None:
                 str(out),
                 "--workers",
                 str(args.workers),
-                *(["--no-skin-contact"] if args.no_skin_contact else []),
+                *(["--skin-contact"] if args.skin_contact else []),
             ]
         )
         total = time.perf_counter() - start

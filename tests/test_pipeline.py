@@ -51,10 +51,11 @@ def test_repose_writes_every_output(tmp_path, capsys):
     records = json.loads((out / "quality.json").read_text())["records"]
     assert [r["pose"] for r in records] == ["walking"] * 2 + ["standing"]
     assert all(r["bone_rigidity_error_mm"] < 1e-6 for r in records)
-    # the body overlapping itself is counted on every frame, and the skin contact ran
+    # the body overlapping itself is counted on every frame; the skin contact ran for the pose,
+    # not for the motion's frames (by default)
     assert all(isinstance(r[k], int) for r in records for k in ("skin_nodes_inside_body", "skin_faces_crossing"))
-    assert json.loads((out / "quality.json").read_text())["skin_contact"] is True
-    assert all("skin" in r["step_seconds"] for r in records)
+    assert [r["skin_contact"] for r in records] == [False, False, True]
+    assert ["skin" in r["step_seconds"] for r in records] == [False, False, True]
     standing = records[-1]  # a pose gets the finishing pass: its volume restoration is reported per region
     assert all(set(z) == {"name", "before_mm3", "after_mm3", "offset_mm", "held"} for z in standing["volume_regions"])
     assert standing["volume_bulge_mm"] == max(
@@ -285,10 +286,10 @@ def test_reposition_in_one_call(tmp_path):
 
 
 def test_poses_are_smoothed_by_default_and_motions_not():
-    from iavca.repositioning.pipeline import improves
+    from iavca.repositioning.pipeline import for_poses
 
-    assert improves(is_motion=False) and not improves(is_motion=True)
-    assert improves(True, asked=True) and not improves(False, asked=False)
+    assert for_poses(is_motion=False) and not for_poses(is_motion=True)
+    assert for_poses(True, asked=True) and not for_poses(False, asked=False)
 
 
 def test_a_warm_started_repair_that_leaves_inverted_elements_is_redone_from_the_deformed_frame(tmp_path, monkeypatch):

@@ -179,3 +179,19 @@ def test_a_small_sitting_ends_with_no_skin_in_the_body_and_the_flag_leaves_it_ou
     assert q.min_altitude_mm >= 0.3 and q.min_dihedral_deg >= 2.0
     bone = rep.parts.segmentation.node_is_bone
     np.testing.assert_array_equal(parted.nodes_mm[bone], without.nodes_mm[bone])
+
+
+def test_a_motions_frames_get_the_skin_contact_when_asked(tmp_path):
+    """A motion's frames (no finishing pass) skip the skin contact by default (``for_poses``) and
+    get it when asked: female_small (small) sitting as a motion's frame (6 skin nodes inside, 41
+    pairs crossing after its repair), parted."""
+    from iavca.avatars.make import make
+    from iavca.repositioning.pipeline import for_poses, pose_frames, prepare
+
+    assert for_poses(is_motion=False) and not for_poses(is_motion=True) and for_poses(True, asked=True)
+    rep = prepare(make(preset="female_small", resolution="small"), tmp_path)
+    values = pose_frames(rep.skeleton, "sitting")[1][0].values
+    plain, parted = (next(rep.poses([values], ["f"], skin_contact=asked)) for asked in (False, True))
+    assert plain.quality.skin_nodes_inside_body + plain.quality.skin_faces_crossing > 0
+    assert (parted.quality.skin_nodes_inside_body, parted.quality.skin_faces_crossing) == (0, 0)
+    assert parted.quality.n_inverted == 0 and parted.quality.soft_nodes_inside_bone == 0

@@ -30,7 +30,7 @@ from pathlib import Path
 from ..avatars.load import load_avatar
 from ..errors import InputError
 from ..io.atomic import atomic_outputs
-from ..repositioning.pipeline import improves, stream_positions
+from ..repositioning.pipeline import for_poses, stream_positions
 from ..repositioning.targets import quality_targets
 from .plan import EXAMPLE_PLAN, Case, read_plan  # noqa: F401 - EXAMPLE_PLAN and read_plan: the batch's API
 
@@ -114,14 +114,14 @@ def run_avatar(cases: list[Case], out: str) -> list[dict]:
     if not todo:
         return []
     start = time.perf_counter()
-    from ..repositioning.pipeline import improves, prepare
+    from ..repositioning.pipeline import for_poses, prepare
 
     summaries = []
     try:
         model = load_avatar(todo[0].avatar, todo[0].resolution)
         work = out / "cases" / f".{todo[0].avatar_name}__{todo[0].deformer.replace('+', '-')}.fit-{os.getpid()}"
         work.mkdir(parents=True, exist_ok=True)
-        finishing = any(improves(c.motion is not None) for c in todo)
+        finishing = any(for_poses(c.motion is not None) for c in todo)
         rep = prepare(model, work, deformer=todo[0].deformer, finishing=finishing)
         fit_s = time.perf_counter() - start
     except Exception as exc:  # noqa: BLE001 - recorded per case; the batch goes on
@@ -151,8 +151,12 @@ def _run_case(case: Case, rep):
         times, frames = motion_frames(
             rep.skeleton, case.motion["file"], map_name=coordinate_map, stride=int(case.motion.get("stride", 1))
         )
+    is_motion = case.motion is not None
     return times, rep.poses(
-        (f.values for f in frames), [case.what] * len(frames), improve=improves(case.motion is not None)
+        (f.values for f in frames),
+        [case.what] * len(frames),
+        improve=for_poses(is_motion),
+        skin_contact=for_poses(is_motion),
     )
 
 

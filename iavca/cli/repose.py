@@ -137,12 +137,12 @@ def _repose(args: argparse.Namespace, out: Path, start: float) -> int:
     from ..io import write_model
     from ..io.atomic import write_text_atomic
     from ..io.xdmf_series import write_series
-    from ..repositioning.pipeline import improves, prepare, stream_positions
+    from ..repositioning.pipeline import for_poses, prepare, stream_positions
 
     workers = args.workers
     model = load_avatar(args.avatar, args.resolution)
     body_map = args.map if args.osim is not None else None  # ignored for iavca's own skeleton
-    finishing = improves(bool(args.motion), args.improve)
+    finishing = for_poses(bool(args.motion), args.improve)
     rep = prepare(model, out, deformer=args.deformer, osim=args.osim, body_map=body_map, finishing=finishing)
     from ..skeleton.model import clamping
 
@@ -165,9 +165,9 @@ def _repose(args: argparse.Namespace, out: Path, start: float) -> int:
                 (r.values for r in resolved),
                 labels,
                 workers=workers if is_motion else 1,
-                improve=improves(is_motion, args.improve),
+                improve=for_poses(is_motion, args.improve),
                 restore_volume=args.volume,
-                skin_contact=args.skin_contact,
+                skin_contact=for_poses(is_motion, args.skin_contact),
             )
             positions = stream_positions(frames, results, keep_positions=not is_motion, after=advance)
             if is_motion:
@@ -184,6 +184,7 @@ def _repose(args: argparse.Namespace, out: Path, start: float) -> int:
                     "time_s": times[k],
                     "inverted_before_repair": fr.inverted_before_repair,
                     "seconds": fr.seconds,
+                    "skin_contact": for_poses(is_motion, args.skin_contact),
                     "step_seconds": dict(fr.step_seconds),
                     "skin_repair_mm": fr.skin_repair_mm,
                     "smoothed_nodes": fr.smoothed_nodes,
@@ -211,7 +212,6 @@ def _repose(args: argparse.Namespace, out: Path, start: float) -> int:
             {
                 "avatar": args.avatar,
                 "deformer": args.deformer,
-                "skin_contact": args.skin_contact,
                 "clamped": clamped,
                 **_driver_record(rep),
                 "records": records,
@@ -338,9 +338,9 @@ def add_parser(sub) -> None:
     p.add_argument(
         "--skin-contact",
         action=argparse.BooleanOptionalAction,
-        default=True,
-        help="keep the skin out of the body where a fold makes it overlap itself (default yes; ~1-3 s a frame "
-        "where it does)",
+        default=None,
+        help="keep the skin out of the body where a fold makes it overlap itself (default: poses yes, motions no; "
+        "3-6 s a standard frame where it does)",
     )
     p.add_argument("--k", action="store_true", help="also write each pose as an LS-DYNA deck (POSE.k)")
     p.add_argument("--split", action="store_true", help="with --k: the Parts/Elements/Nodes layout in POSE/")

@@ -843,6 +843,25 @@ def _triangles_cross(nodes: np.ndarray, f: np.ndarray, g: np.ndarray) -> bool:  
 
 
 @numba.njit(cache=True, nogil=True)
+def _share_a_node(f: np.ndarray, g: np.ndarray) -> bool:  # pragma: no cover - compiled
+    """Whether triangles ``f`` and ``g`` (3,) node indices have a node in common."""
+    for i in range(3):
+        for j in range(3):
+            if f[i] == g[j]:
+                return True
+    return False
+
+
+@numba.njit(cache=True, nogil=True)
+def _boxes_apart(lo: np.ndarray, hi: np.ndarray, f: int, g: int) -> bool:  # pragma: no cover - compiled
+    """Whether the boxes ``lo[f]``-``hi[f]`` and ``lo[g]``-``hi[g]`` ((F, 3) corners) are apart."""
+    for ax in range(3):
+        if lo[f, ax] > hi[g, ax] or lo[g, ax] > hi[f, ax]:
+            return True
+    return False
+
+
+@numba.njit(cache=True, nogil=True)
 def crossing_triangle_pairs(
     nodes: np.ndarray, faces: np.ndarray, low: np.ndarray, cell_mm: float, shape: np.ndarray, big: np.ndarray
 ) -> np.ndarray:  # pragma: no cover - compiled
@@ -895,11 +914,7 @@ def crossing_triangle_pairs(
             f = owners[order[s]]
             for t in range(s + 1, stop):
                 g = owners[order[t]]
-                apart = False
-                for ax in range(3):
-                    if lo[f, ax] > hi[g, ax] or lo[g, ax] > hi[f, ax]:
-                        apart = True
-                if apart:
+                if _boxes_apart(lo, hi, f, g):
                     continue
                 # the pair is tested in the cell of its boxes' overlap's lowest corner only
                 if (
@@ -908,14 +923,7 @@ def crossing_triangle_pairs(
                     or max(first[f, 2], first[g, 2]) != cz
                 ):
                     continue
-                shared = False
-                for i in range(3):
-                    for j in range(3):
-                        if faces[f, i] == faces[g, j]:
-                            shared = True
-                if shared:
-                    continue
-                if _triangles_cross(nodes, faces[f], faces[g]):
+                if not _share_a_node(faces[f], faces[g]) and _triangles_cross(nodes, faces[f], faces[g]):
                     found.append((min(f, g), max(f, g)))
         start = stop
     for f in range(n):
@@ -924,18 +932,9 @@ def crossing_triangle_pairs(
         for g in range(n):
             if g == f or (big[g] and g < f):  # a pair of big ones once
                 continue
-            apart = False
-            for ax in range(3):
-                if lo[f, ax] > hi[g, ax] or lo[g, ax] > hi[f, ax]:
-                    apart = True
-            if apart:
+            if _boxes_apart(lo, hi, f, g):
                 continue
-            shared = False
-            for i in range(3):
-                for j in range(3):
-                    if faces[f, i] == faces[g, j]:
-                        shared = True
-            if not shared and _triangles_cross(nodes, faces[f], faces[g]):
+            if not _share_a_node(faces[f], faces[g]) and _triangles_cross(nodes, faces[f], faces[g]):
                 found.append((min(f, g), max(f, g)))
     out = np.empty((len(found), 2), np.int64)
     for i in range(len(found)):
@@ -961,13 +960,6 @@ def count_crossings(nodes: np.ndarray, these: np.ndarray, others: np.ndarray) ->
                 if lo_g > hi_f[ax] or lo_f[ax] > hi_g:
                     apart = True
                     break
-            if apart:
-                continue
-            shared = False
-            for a in range(3):
-                for b in range(3):
-                    if f[a] == g[b]:
-                        shared = True
-            if not shared and _triangles_cross(nodes, f, g):
+            if not apart and not _share_a_node(f, g) and _triangles_cross(nodes, f, g):
                 count += 1
     return count

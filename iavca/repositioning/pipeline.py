@@ -149,7 +149,7 @@ class Repositioner:
             its poor elements optimized, its volume restored, then smoothed.
         :param restore_volume: with ``improve``, restore the volume (else only smooth).
         :param skin_contact: keep the skin out of the body where it overlaps itself
-            (:meth:`iavca.repositioning.gate.Gate.separate_skin`, ~1-3 s at standard where a
+            (:meth:`iavca.repositioning.gate.Gate.separate_skin`, 3-6 s at standard where a
             walking or running frame's armpits overlap).
 
         Every frame counts its skin nodes inside the body and its crossing skin triangles
@@ -322,9 +322,9 @@ def named_poses_refused(field: str, names: str) -> InputError:
     )
 
 
-def improves(is_motion: bool, asked: bool | None = None) -> bool:
-    """Whether frames end with the finishing pass (volume restored, then smoothed): ``asked`` if
-    given, else for a pose and not for a motion's frames (the pass costs seconds per frame)."""
+def for_poses(is_motion: bool, asked: bool | None = None) -> bool:
+    """Whether a frame gets a step that costs seconds a frame (the finishing pass, the skin
+    contact): ``asked`` if given, else for a pose and not for a motion's frames."""
     return (not is_motion) if asked is None else bool(asked)
 
 
@@ -480,7 +480,7 @@ def reposition(
     workdir: str | Path | None = None,
     workers: int = 1,
     restore_volume: bool = True,
-    skin_contact: bool = True,
+    skin_contact: bool | None = None,
 ) -> list[FrameResult]:
     """Reposition an avatar to one pose or through a motion, in one call (:func:`prepare`, then
     :meth:`Repositioner.poses`; use those to stream a long motion instead of keeping it).
@@ -500,7 +500,8 @@ def reposition(
     :param improve: end each frame's quality gate with the finishing pass, the soft-tissue
         volume restored and the smoothing pass (default: for a pose, not for a motion).
     :param restore_volume: with the finishing pass, restore the volume (else only smooth).
-    :param skin_contact: keep the skin out of the body where it overlaps itself (:meth:`Repositioner.pose`).
+    :param skin_contact: keep the skin out of the body where it overlaps itself
+        (:meth:`Repositioner.pose`; default: for a pose, not for a motion: 3-6 s a standard frame).
     :param workdir: where the scaled skeleton is written (default: a temporary directory,
         removed afterwards).
     :returns: one :class:`FrameResult` per frame: node positions (N, 3) mm and quality.
@@ -526,7 +527,7 @@ def reposition(
             deformer=deformer,
             osim=osim,
             body_map=body_map,
-            finishing=improves(motion is not None, improve),
+            finishing=for_poses(motion is not None, improve),
         )
         if rep.user_model:
             map_name = None
@@ -546,8 +547,8 @@ def reposition(
                 [f.values for f in frames],
                 names,
                 workers=workers,
-                improve=improves(motion is not None, improve),
+                improve=for_poses(motion is not None, improve),
                 restore_volume=restore_volume,
-                skin_contact=skin_contact,
+                skin_contact=for_poses(motion is not None, skin_contact),
             )
         )
