@@ -59,10 +59,12 @@ def crossing_faces(nodes_mm: np.ndarray, faces: np.ndarray) -> np.ndarray:
     if len(faces) < 2:
         return np.zeros((0, 2), np.int64)
     nodes = np.ascontiguousarray(nodes_mm, dtype=np.float64)
-    corners = nodes[faces.ravel()]
-    low, size = corners.min(axis=0), np.ptp(corners, axis=0)
-    extent = np.ptp(nodes[faces], axis=1).max(axis=1)  # (F,) each triangle's largest box side
-    cell_mm = max(CELL_MM, float(np.percentile(extent, 99)), float(np.prod(size) / MAX_CELLS) ** (1 / 3))
+    a, b, c = nodes[faces[:, 0]], nodes[faces[:, 1]], nodes[faces[:, 2]]
+    lo, hi = np.minimum(np.minimum(a, b), c), np.maximum(np.maximum(a, b), c)
+    low, size = lo.min(axis=0), hi.max(axis=0) - lo.min(axis=0)
+    extent = (hi - lo).max(axis=1)  # (F,) each triangle's largest box side
+    k = int(0.99 * (len(extent) - 1))
+    cell_mm = max(CELL_MM, float(np.partition(extent, k)[k]), float(np.prod(size) / MAX_CELLS) ** (1 / 3))
     shape = np.floor(size / cell_mm).astype(np.int64) + 1
     big = extent > BIG_CELLS * cell_mm
     pairs = crossing_triangle_pairs(nodes, faces, low, cell_mm, shape, big)
