@@ -42,7 +42,7 @@ def crossing_skin_faces(model: FEModel, nodes_mm: np.ndarray | None = None) -> n
     """(K, 2) indices into ``model.boundary_faces`` of the pairs of skin triangles that cross
     each other (an edge of one passes through the other; pairs sharing a node are not tested),
     the nodes at ``nodes_mm`` (N, 3) mm (default: the model's own); each row ascending, rows in
-    ascending order. ~0.1 s at standard resolution (95,000 triangles)."""
+    ascending order. ~0.1 s at standard resolution (83,216 triangles)."""
     nodes = np.ascontiguousarray(model.nodes_mm if nodes_mm is None else nodes_mm, dtype=np.float64)
     return crossing_faces(nodes, model.boundary_faces)
 
