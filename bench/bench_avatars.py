@@ -3,8 +3,9 @@
 Prints, per preset and resolution: nodes, tets, labels, total volume against mass / 1.01 kg/L,
 bone volume share, quality (inverted, share below scaled Jacobian 0.2, min dihedral), the
 explicit time step (smallest altitude, elements below 0.5 mm, the step over the deformable
-tissues at their wave speeds, the mass LS-DYNA's DT2MS would add to run at 0.3 us), time to
-make (uncached); then the sweep's worst figures. Usage:
+tissues at their wave speeds, the mass LS-DYNA's DT2MS would add to run at 0.3 us), the skin
+overlapping itself (skin nodes inside the body / skin triangle pairs crossing), time to make
+(uncached); then the sweep's worst figures. Usage:
 
     .venv/bin/python bench/bench_avatars.py [--sweep N] [--resolution small|standard|both] [--png DIR]
 """
@@ -63,6 +64,7 @@ def row(name: str, spec: BodySpec, resolution: str, png_dir: str | None) -> dict
         below_half_mm=int(q.altitudes_below_mm["0.5"]),
         dt_us=step.dt_us,
         added_mass=step.added_mass_share,
+        skin_overlap=(q.skin_nodes_inside_body, q.skin_faces_crossing),
         inverted_before=report.inverted_before_repair,
         seconds=seconds,
         named=named,
@@ -73,9 +75,9 @@ def print_rows(rows: list[dict]) -> None:
     print(
         "| avatar | resolution | nodes | tets | labels | volume L (mass/1.01) | bone "
         "share | inverted (before repair) | SJ < 0.2 | min dihedral deg | min altitude mm | < 0.5 mm "
-        "| dt us | added mass at 0.3 us | time s |"
+        "| dt us | added mass at 0.3 us | skin in body / crossing | time s |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
             f"| {r['name']} | {r['resolution']} | {r['nodes']:,} | {r['tets']:,} "
@@ -83,7 +85,8 @@ def print_rows(rows: list[dict]) -> None:
             f"{100 * (r['volume_l'] / r['expected_l'] - 1):+.1f} %) | "
             f"{100 * r['bone_share']:.1f} % | {r['inverted']} ({r['inverted_before']}) | "
             f"{100 * r['below']:.2f} % | {r['min_dihedral']:.2f} | {r['min_altitude']:.3f} | "
-            f"{r['below_half_mm']:,} | {r['dt_us']:.3f} | {100 * r['added_mass']:.4f} % | {r['seconds']:.1f} |"
+            f"{r['below_half_mm']:,} | {r['dt_us']:.3f} | {100 * r['added_mass']:.4f} % | "
+            f"{r['skin_overlap'][0]} / {r['skin_overlap'][1]} | {r['seconds']:.1f} |"
         )
 
 
@@ -158,6 +161,8 @@ def main() -> None:
             f"min altitude {min(r['min_altitude'] for r in sweep):.3f} mm "
             f"({max(r['below_half_mm'] for r in sweep)} elements below 0.5 mm at most), "
             f"dt {min(r['dt_us'] for r in sweep):.3f} us, "
+            f"skin in body / crossing at most {max(r['skin_overlap'][0] for r in sweep)} / "
+            f"{max(r['skin_overlap'][1] for r in sweep)}, "
             f"slowest {max(r['seconds'] for r in sweep):.1f} s ({worst['name']})"
         )
 
