@@ -5,8 +5,9 @@ the arm on the flank) skinning lets one side's skin sink into the other's tissue
 (:mod:`iavca.mesh.overlap` measures it). This module gives the relaxation
 (:mod:`iavca.repositioning.relaxation`) the two sides as obstacles for each other, in the same
 form as the bones (:mod:`iavca.mesh.contact`): a skin node ``p`` found inside the body (the exact
-test, :func:`iavca.mesh.overlap.points_strictly_inside`) becomes a contact, kept on its side of
-the plane halfway between it and the opposite skin,
+test, :func:`iavca.mesh.overlap.points_strictly_inside`) or at a corner of crossing skin
+triangles becomes a contact, kept on its side of the plane halfway between it and the opposite
+skin,
 
     n . x_p >= n . (x_p + x_q) / 2 + gap / 2,   n = (n_q - n_p) / |n_q - n_p|,
 
@@ -14,7 +15,8 @@ the plane halfway between it and the opposite skin,
 ``FACING_COS`` apart), both at the positions of the alternation before. The opposite node is a
 contact too when it lies inside the first side's tissue, so both sides give way by half; where
 it does not move, the plane moves on towards it by half the remaining distance each alternation.
-The planes let the skin slide (contact without friction).
+The planes let the skin slide (contact without friction). What the planes cannot part (a crease
+pinched within a few triangles of itself) :func:`uncross_skin` mends node by node.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from .contact import Obstacles
 from .metrics import vertex_normals
 from .model import Adjacency, FEModel
 from .overlap import crossing_faces, points_strictly_inside, skin_inside_body
+from .relocate import DIRECTIONS, SJ_FLOOR, SJ_SHARE, star_shapes
 
 #: Two skin nodes face each other when their outward normals' cosine is below this: across a
 #: fold the sides face each other (cosine ~ -1); neighbours on one side do not (~ +1).
@@ -55,8 +58,8 @@ def crossing_corners(nodes_mm: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 def overlapping_skin(model: FEModel, nodes_mm: np.ndarray) -> np.ndarray:
     """(K,) sorted: the skin nodes of ``model`` at ``nodes_mm`` (N, 3) strictly inside one of
-    its elements (:func:`iavca.mesh.overlap.skin_inside_body`) or behind a skin triangle their
-    own triangles cross (:func:`crossing_corners`)."""
+    its elements (:func:`iavca.mesh.overlap.skin_inside_body`) or at a corner of a skin
+    triangle crossing another (:func:`crossing_corners`)."""
     x = np.ascontiguousarray(nodes_mm, dtype=np.float64)
     return np.union1d(skin_inside_body(model, x), crossing_corners(x, model.boundary_faces))
 
@@ -185,7 +188,6 @@ def uncross_skin(
     0.8 of the smaller of its own and 0.05); ``rounds`` passes."""
     from .kernels import count_crossings
     from .kernels import node_elements as face_map
-    from .relocate import DIRECTIONS, SJ_FLOOR, SJ_SHARE, star_shapes
 
     x = np.array(nodes_mm, dtype=np.float64)
     origin = x.copy()
