@@ -108,7 +108,7 @@ class GateSettings:
     #: a frame with more skin nodes overlapping than the relaxation holds contacts
     #: (``relaxation.MAX_CONTACTS``) is not relaxed for them (a deep squat's 5,455: the relaxation
     #: left 4,459 and pushed 637 soft nodes into bone in 85 s), and one with more skin triangle
-    #: pairs crossing than this is not uncrossed (the squat's 1,608: 1,382 left after 60 s)
+    #: pairs crossing than this is not uncrossed (the squat's 1,608: 1,382 left, 121 nodes moved)
     skin_contact_max_nodes: int = 1000
     skin_uncross_max_pairs: int = 300
 
