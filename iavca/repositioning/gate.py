@@ -16,8 +16,12 @@ gets the finishing pass (:meth:`Gate.finish`), each step a function ``Frame -> S
    (:func:`iavca.repositioning.repair.improve_frame`).
 
 Steps 2-4 run through :meth:`Gate.holding_pushed`: a step that pushes soft nodes into bone
-keeps its result with them put back, or runs again holding them. Bone nodes never move. The
-bounds are a :class:`~iavca.repositioning.settings.GateSettings`.
+keeps its result with them put back, or runs again holding them.
+
+Then every pose (a motion's frame when asked) gets :meth:`Gate.separate_skin`, the skin kept
+out of the body where a fold makes it overlap itself (:mod:`iavca.mesh.selfcontact`), and every
+frame :meth:`Gate.lift_needles`. Bone nodes never move. The bounds are a
+:class:`~iavca.repositioning.settings.GateSettings`.
 """
 
 from __future__ import annotations
@@ -46,17 +50,17 @@ from .pose_quality import RIGID_TOL_MM, PoseAssessor
 from .relaxation import InteriorRelaxer
 from .repair import improve_frame, optimize_frame, repair_frame, repair_thresholds, smoothing_interfaces
 from .settings import GateSettings
+from .targets import quality_targets
 from .volume import VolumeRestorer
 
 log = logging.getLogger(__name__)
 
 #: A skin contact round is kept when it leaves the share of elements below the assessor's
-#: threshold and the soft-tissue volume change within these targets (``targets.toml``), or
-#: within a slack of what they were: parting a fold squeezes its tissue (the Figure 9 bar at
+#: threshold and the soft-tissue volume change within their targets (``targets.toml``), or
+#: within this slack of what they were: parting a fold squeezes its tissue (the Figure 9 bar at
 #: 150 deg, its joint 10 mm off the inner side: 99 skin nodes overlapping -> 0, the share below
 #: 0.2 4.95 -> 3.26 %, the soft volume +6.57 -> +6.68 %).
-SHARE_BELOW_TARGET, SHARE_BELOW_SLACK = 0.01, 0.001
-SOFT_VOLUME_TARGET, SOFT_VOLUME_SLACK = 0.03, 0.005
+SHARE_BELOW_SLACK, SOFT_VOLUME_SLACK = 0.001, 0.005
 #: The skin contact's obstacles reach this much beyond its zone of free nodes: a free skin node
 #: may end up in the elements next to it.
 ZONE_MARGIN = 1.25
@@ -397,8 +401,9 @@ class Gate:
 
     def _within_targets(self, after: Frame, before: Frame) -> bool:
         """Whether ``after`` has no element inverted, its share below the assessor's threshold
-        within the target (1 %) or ``SHARE_BELOW_SLACK`` of ``before``'s, and its soft-tissue
-        volume change within the target (3 %) or ``SOFT_VOLUME_SLACK`` of ``before``'s."""
+        within its target (:attr:`targets_`, 1 %) or ``SHARE_BELOW_SLACK`` of ``before``'s, and
+        its soft-tissue volume change within its target (3 %) or ``SOFT_VOLUME_SLACK`` of
+        ``before``'s."""
         if np.any(after.scaled_jacobians <= 0.0):
             return False
         threshold, assessor = self.assessor.sj_threshold, self.assessor
@@ -406,8 +411,9 @@ class Gate:
             np.count_nonzero(f.scaled_jacobians < threshold) / max(self.model.n_elements, 1) for f in (after, before)
         ]
         volume = [abs(assessor.soft_volume_change(f.shapes)) for f in (after, before)]
-        return poor[0] <= max(SHARE_BELOW_TARGET, poor[1] + SHARE_BELOW_SLACK) and volume[0] <= max(
-            SOFT_VOLUME_TARGET, volume[1] + SOFT_VOLUME_SLACK
+        poor_target, volume_target = self.targets_
+        return poor[0] <= max(poor_target, poor[1] + SHARE_BELOW_SLACK) and volume[0] <= max(
+            volume_target, volume[1] + SOFT_VOLUME_SLACK
         )
 
     def _separated(self, frame: Frame, offenders: np.ndarray, hold: np.ndarray) -> Frame:
@@ -572,6 +578,13 @@ class Gate:
         than in the first pose that finishes; returns itself."""
         _ = (self.interior_relaxer_, self.volume_restorer_, self.bone_surface_, self.interfaces_, self.optimize_target_)
         return self
+
+    @cached_property
+    def targets_(self) -> tuple[float, float]:
+        """(the largest share below scaled Jacobian 0.2, the largest soft-tissue volume change)
+        a frame must keep, from ``targets.toml`` (:func:`~iavca.repositioning.targets.quality_targets`)."""
+        bound = {t.field: t.high for t in quality_targets()}
+        return float(bound["share_sj_below_0_2"]), float(bound["soft_volume_change"])
 
     @cached_property
     def optimize_target_(self) -> np.ndarray:
