@@ -332,9 +332,9 @@ class Gate:
         by node (:meth:`uncrossed`: a pinched crease the planes cannot part). Up to
         ``skin_contact_rounds`` rounds; none when more than ``skin_contact_max_nodes`` skin nodes
         overlap (logged; the record counts them). Not kept when nothing overlaps."""
-        s, current = self.settings, frame
+        s, current, known = self.settings, frame, None  # known: what the last round left, if still so
         for _ in range(s.skin_contact_rounds):
-            offenders = overlapping_skin(self.model, current.nodes_mm)
+            offenders = overlapping_skin(self.model, current.nodes_mm) if known is None else known
             if not offenders.size:
                 break
             if offenders.size > s.skin_contact_max_nodes:
@@ -358,9 +358,11 @@ class Gate:
                 left.size,
                 "kept" if kept else "dropped",
             )
-            current = self.uncrossed(result.frame if kept else current)
             if not kept:
+                current = self.uncrossed(current)
                 break
+            current = self.uncrossed(result.frame)
+            known = left if current is result.frame else None  # the uncrossing moved nothing
         return StepResult(current, current is not frame)
 
     def uncrossed(self, frame: Frame) -> Frame:
@@ -379,17 +381,14 @@ class Gate:
                     s.skin_uncross_max_pairs,
                 )
             return frame
-        soft = ~self.parts.segmentation.node_is_bone
 
         def uncross(hold: np.ndarray) -> tuple[np.ndarray, tuple]:
-            movable = soft.copy()
-            movable[hold] = False
             done = uncross_skin(
                 frame.nodes_mm,
                 self.model.boundary_faces,
                 self.model.tets,
                 self.model.node_elements,
-                movable,
+                self.soft_except(hold),
                 self.edges_mm_,
                 min_altitude_mm=s.needle_altitude_mm,
                 min_dihedral_deg=s.needle_dihedral_deg,
@@ -510,19 +509,16 @@ class Gate:
         its star's worst), each within ``needle_move_mm``; :meth:`holding_pushed`. Not kept
         when there is none."""
         s = self.settings
-        soft = ~self.parts.segmentation.node_is_bone
         reach = np.full(self.model.n_nodes, s.needle_move_mm)
         aim = 1.0 + s.needle_aim_margin
         start = time.perf_counter()
 
         def lift(hold: np.ndarray) -> tuple[np.ndarray, tuple]:
-            free = soft.copy()
-            free[hold] = False
             lifted = relocate_needles(
                 frame.nodes_mm,
                 self.model.tets,
                 self.model.node_elements,
-                free,
+                self.soft_except(hold),
                 reach,
                 min_altitude_mm=s.needle_altitude_mm,
                 min_dihedral_deg=s.needle_dihedral_deg,
@@ -570,6 +566,13 @@ class Gate:
             log.info("%s pushed %d soft nodes into bone: holding them", what, pushed.size)
         log.warning("%s pushed soft nodes into bone %d times: left out", what, self.settings.pushed_tries)
         return StepResult(frame, False)
+
+    def soft_except(self, hold: np.ndarray) -> np.ndarray:
+        """(N,) bool: the soft-tissue nodes other than ``hold`` (K,), the nodes a node-by-node
+        step (the needle relocation, the uncrossing) may move."""
+        out = ~self.parts.segmentation.node_is_bone
+        out[hold] = False
+        return out
 
     # -- what depends on the avatar only, built at first use ----------------------------------
     def with_finishing(self) -> Gate:
