@@ -39,14 +39,24 @@ def cycle(spec: dict) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     def curve(values, shift=0.0):
         return CubicSpline(knots, np.asarray(values, float), bc_type="periodic")((phase + shift) % 1.0)
 
-    for name, values in spec["right"].items():
+    for name, values in spec.get("right", {}).items():
         curves[f"{name}_r"] = curve(values)
         curves[f"{name}_l"] = curve(values, 0.5)
-    for name, values in spec["whole"].items():
+    for name, values in spec.get("whole", {}).items():
         curves[name] = curve(values)
     times = phase * float(spec["cycle_s"])
-    curves["pelvis_tx"] = float(spec["speed_m_s"]) * times
+    if "speed_m_s" in spec:
+        curves["pelvis_tx"] = float(spec["speed_m_s"]) * times
     return times, curves
+
+
+def grounded(skeleton: Skeleton, curves: dict[str, np.ndarray], n: int, ground: float) -> None:
+    """Set ``curves["pelvis_ty"]`` so that each of the ``n`` frames' lowest foot point is at ``ground``."""
+    heights = []
+    for k in range(n):
+        frame = {name: float(np.broadcast_to(values, (n,))[k]) for name, values in curves.items()}
+        heights.append(static_pose(skeleton, frame, ground)["pelvis_ty"])
+    curves["pelvis_ty"] = np.array(heights)
 
 
 def complete(skeleton: Skeleton, values: dict) -> tuple[list[str], dict]:
@@ -71,6 +81,8 @@ def main() -> None:
             )
         else:
             times, curves = cycle(pose)
+            if pose.get("grounded", False):
+                grounded(skeleton, curves, len(times), ground)
             columns, values = complete(skeleton, curves)
             data = np.column_stack([np.broadcast_to(values[c], times.shape) for c in columns])
             write_motion(out / f"{name}.mot", times, columns, data, name=name, overwrite=True)

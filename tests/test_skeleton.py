@@ -20,7 +20,18 @@ from iavca.skeleton.poses import named_poses
 from iavca.skeleton.scale import load_joint_map, scale_skeleton
 
 ROOT = Path(__file__).resolve().parents[1]
-NAMED = ("standing", "walking", "running", "sitting", "squatting")
+NAMED = (
+    "standing",
+    "walking",
+    "running",
+    "sitting",
+    "squatting",
+    "deep_squat",
+    "cross_legged",
+    "arm_raise",
+    "reaching_overhead",
+    "arms_crossed",
+)
 
 
 @pytest.fixture(scope="module")
@@ -177,6 +188,29 @@ def test_named_pose_angles(skeleton):
     assert np.allclose(
         walk.column("hip_flexion_l"), np.roll(walk.column("hip_flexion_r"), -walk.n_frames // 2 - 1), atol=8
     )
+
+
+def test_deep_and_overhead_pose_angles(skeleton):
+    """The deep squat reaches knee >= 130 and ankle dorsiflexion >= 40 deg, the arm raise
+    shoulder flexion 165 deg (both at their middle frame, the named pose), each frame with the
+    lowest foot point at the standing height (grounded), and both return to standing."""
+    feet = ("calcn_r", "calcn_l", "toes_r", "toes_l")
+
+    def lowest_m(values):
+        poses = skeleton.forward_kinematics(values)
+        return min(poses.body(b)[1][1] for b in feet)
+
+    ground = lowest_m(skeleton.resolve({}).values)
+    for name, column, peak in (("deep_squat", "knee_angle_r", -140), ("arm_raise", "arm_flex_l", 165)):
+        motion = read_motion(named_poses()[name])
+        middle = motion.n_frames // 2
+        assert motion.column(column)[middle] == pytest.approx(peak, abs=0.5)
+        assert motion.column(column)[0] == pytest.approx(0.0, abs=0.5)
+        frames = resolve_motion(skeleton, motion)
+        for k in (0, middle // 2, middle):
+            assert lowest_m(frames[k].values) == pytest.approx(ground, abs=1e-6)
+    squat = read_motion(named_poses()["deep_squat"])
+    assert -squat.column("knee_angle_l").min() >= 130 and squat.column("ankle_angle_r").max() >= 40
 
 
 def _write_mot(path: Path, body: str) -> Path:

@@ -47,7 +47,7 @@ def cmd_show(args: argparse.Namespace) -> int:
 
     _opensim_log_follows_ours()
     skeleton = Skeleton(args.osim)
-    names = args.pose or sorted(named_poses(), key=["standing", "walking", "running", "sitting", "squatting"].index)
+    names = args.pose or list(named_poses())
     frame = FrameMap.default()
     index = {j: k for k, j in enumerate(skeleton.joints)}
     bones = tuple(
