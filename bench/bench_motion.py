@@ -1,9 +1,13 @@
-"""End-to-end time of a motion at standard resolution (the #7 target: 100 frames in <= 15 s):
-`iavca repose` on a preset, the shipped walking cycle resampled to the number of frames asked
-for, XDMF series and quality report written; prints the stage times and per-frame figures.
+"""End-to-end time and worst frame of the shipped motions at standard resolution: `iavca repose`
+on a preset for each motion (walking, running, arm_raise, deep_squat), XDMF series and quality
+report written; per motion the seconds per frame and the worst frame on every quality target,
+by default (every frame finished: the first by the finishing pass, each next one from the
+frame before's correction where that meets the targets) and with `--fast` (skinning, repair,
+needle lift).
 
-    .venv/bin/python bench/bench_motion.py [--preset male_average] [--frames 100] [--resolution standard]
-        [--workers N] [--skin-contact]
+    .venv/bin/python bench/bench_motion.py [--preset male_average] [--resolution standard]
+        [--motions walking running arm_raise deep_squat] [--frames N] [--modes default fast]
+        [--workers N]
 """
 
 from __future__ import annotations
@@ -16,22 +20,30 @@ import time
 from pathlib import Path
 
 from iavca.cli import main as iavca_main
+from iavca.repositioning.targets import quality_targets
 from iavca.skeleton.motion import read_motion
 
+POSES = Path(__file__).resolve().parents[1] / "skeletons" / "poses"
+#: (record field, heading, worst of the frames: max or min, format)
+FIGURES = (
+    ("n_inverted", "inv", max, "{:d}"),
+    ("share_sj_below_threshold", "SJ<0.2 %", max, "{:.2%}"),
+    ("soft_nodes_inside_bone", "in bone", max, "{:d}"),
+    ("soft_volume_change", "vol %", None, "{:+.2%}"),
+    ("min_altitude_mm", "alt mm", min, "{:.3f}"),
+    ("min_dihedral_deg", "dih deg", min, "{:.2f}"),
+    ("skin_nodes_inside_body", "skin in", max, "{:d}"),
+    ("skin_faces_crossing", "skin x", max, "{:d}"),
+)
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--preset", default="male_average")
-    ap.add_argument("--frames", type=int, default=100)
-    ap.add_argument("--resolution", default="standard")
-    ap.add_argument("--workers", type=int, default=1, help="worker processes (default 1, as iavca repose)")
-    ap.add_argument(
-        "--skin-contact", action="store_true", help="as iavca repose --skin-contact (frames skip it by default)"
-    )
-    args = ap.parse_args()
-    walking = Path(__file__).resolve().parents[1] / "skeletons" / "poses" / "walking.mot"
-    span = float(read_motion(walking).times_s[-1])
-    rate = (args.frames - 1) / span * (1 + 1e-9)
+
+def run(preset: str, resolution: str, motion: str, frames: int | None, fast: bool, workers: int) -> dict:
+    """One `iavca repose` of ``motion``; its records, end-to-end seconds and exit status."""
+    path = POSES / f"{motion}.mot"
+    extra = []
+    if frames:
+        span = float(read_motion(path).times_s[-1])
+        extra = ["--rate", f"{(frames - 1) / span * (1 + 1e-9):.9g}"]
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "motion"
         start = time.perf_counter()
@@ -39,50 +51,67 @@ def main() -> None:
             [
                 "-q",
                 "repose",
-                f"preset:{args.preset}",
+                f"preset:{preset}",
                 "--resolution",
-                args.resolution,
+                resolution,
                 "--motion",
-                str(walking),
-                "--rate",
-                f"{rate:.9g}",
+                str(path),
+                *extra,
                 "-o",
                 str(out),
                 "--workers",
-                str(args.workers),
-                *(["--skin-contact"] if args.skin_contact else []),
+                str(workers),
+                *(["--fast"] if fast else []),
             ]
         )
         total = time.perf_counter() - start
         records = json.loads((out / "quality.json").read_text())["records"]
-        size_mb = sum(p.stat().st_size for p in out.iterdir()) / 1e6
-    seconds = [r["seconds"] for r in records]
-    print(
-        f"{args.preset} ({args.resolution}), walking resampled to "
-        f"{len(records)} frames at {rate:.1f} Hz; exit status {code}"
-    )
-    workers = args.workers
-    print(
-        f"end to end {total:.1f} s (target 15 s for 100 frames) on {workers} "
-        f"worker process(es); frames {sum(seconds):.1f} s of compute "
-        f"(summed over the workers): first {seconds[0]:.2f} s, median "
-        f"{statistics.median(seconds):.2f} s, max {max(seconds):.2f} s"
-    )
-    print(
-        f"inverted after the gate: max {max(r['n_inverted'] for r in records)} "
-        f"(before: {min(r['inverted_before_repair'] for r in records)}-"
-        f"{max(r['inverted_before_repair'] for r in records)}); SJ < 0.2: "
-        f"{100 * max(r['share_sj_below_threshold'] for r in records):.2f} % at most; "
-        f"soft nodes in bone: max {max(r['soft_nodes_inside_bone'] for r in records)}; "
-        f"skin moved by the repair: max {max(r['skin_repair_mm'] for r in records):.1f} mm; "
-        f"smallest altitude {min(r['min_altitude_mm'] for r in records):.3f} mm, dihedral "
-        f"{min(r['min_dihedral_deg'] for r in records):.2f} deg, time step "
-        f"{min(r['time_step_us'] for r in records):.3f} us; skin nodes inside the body: max "
-        f"{max(r['skin_nodes_inside_body'] for r in records)}, skin triangle pairs crossing: max "
-        f"{max(r['skin_faces_crossing'] for r in records)}; skin contact "
-        f"{sum(r['step_seconds'].get('skin', 0.0) for r in records):.1f} s in all"
-    )
-    print(f"outputs {size_mb:.0f} MB")
+    return {"records": records, "total_s": total, "code": code}
+
+
+def met(record: dict, bounds: dict) -> bool:
+    """Whether one frame's record meets every quality target (targets.toml)."""
+    fields = {
+        "inverted": record["n_inverted"],
+        "share_sj_below_0_2": record["share_sj_below_threshold"],
+        "soft_nodes_inside_bone": record["soft_nodes_inside_bone"],
+        "soft_volume_change": record["soft_volume_change"],
+        "min_altitude_mm": record["min_altitude_mm"],
+        "skin_nodes_inside_body": record["skin_nodes_inside_body"],
+        "skin_faces_crossing": record["skin_faces_crossing"],
+    }
+    return all(t.met(fields[t.field]) for t in bounds if t.field in fields)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--preset", default="male_average")
+    ap.add_argument("--resolution", default="standard")
+    ap.add_argument("--motions", nargs="+", default=["walking", "running", "arm_raise", "deep_squat"])
+    ap.add_argument("--frames", type=int, default=None, help="resample each motion to this many frames")
+    ap.add_argument("--modes", nargs="+", default=["default", "fast"], choices=["default", "fast"])
+    ap.add_argument("--workers", type=int, default=1, help="worker processes (default 1, as iavca repose)")
+    args = ap.parse_args()
+    bounds = quality_targets()
+    head = ["motion", "mode", "frames", "s/frame median", "max", "end to end s", "full/carried/none"]
+    head += [h for _, h, _, _ in FIGURES] + ["frames meeting every target"]
+    print(f"{args.preset} ({args.resolution}), {args.workers} worker process(es)")
+    print("| " + " | ".join(head) + " |")
+    print("|" + " --- |" * len(head))
+    for motion in args.motions:
+        for mode in args.modes:
+            got = run(args.preset, args.resolution, motion, args.frames, mode == "fast", args.workers)
+            records = got["records"]
+            seconds = [r["seconds"] for r in records]
+            how = [sum(r["finishing"] == h for r in records) for h in ("full", "carried", "none")]
+            cells = [motion, mode, str(len(records)), f"{statistics.median(seconds):.2f}", f"{max(seconds):.2f}"]
+            cells += [f"{got['total_s']:.1f}", "/".join(map(str, how))]
+            for field, _, worst, form in FIGURES:
+                values = [r[field] for r in records]
+                value = max(values, key=abs) if worst is None else worst(values)
+                cells.append(form.format(value))
+            cells.append(f"{sum(met(r, bounds) for r in records)} of {len(records)}")
+            print("| " + " | ".join(cells) + " |", flush=True)
 
 
 if __name__ == "__main__":

@@ -62,6 +62,7 @@ def test_a_motion_case_streams_its_frames_into_one_series(tmp_path, cluster):
     (name,) = _cases(out)
     meta = json.loads((out / "cases" / name / "case.json").read_text())
     assert meta["frames"] == 3 and meta["quality"]["bone_rigidity_error_mm"] < 1e-6
+    assert meta["finishing"]["full"] >= 1 and meta["finishing"]["none"] == 0  # finished by default
     (series,) = (out / "cases" / name).glob("*.h5")
     with h5py.File(series) as h5:
         assert sorted(h5["geometry"]) == ["0", "1", "2"] and h5["geometry/2"].shape[1] == 3
@@ -98,6 +99,20 @@ def test_a_motion_driven_by_its_own_opensim_model(tmp_path, cluster):
     # the body map must exist
     plan.write_text(plan.read_text().replace('map = "pose2sim"', 'map = "nosuchmap"'))
     with pytest.raises(InputError, match=r"motions\[0\]\.map"):
+        read_plan(plan)
+
+
+def test_a_motion_can_be_fast_and_says_so_as_a_boolean(tmp_path):
+    from iavca.skeleton.poses import named_poses
+
+    walking = str(named_poses()["walking"]).replace("\\", "/")
+    plan = tmp_path / "plan.toml"
+    body = 'resolution = "small"\nmotions = [{{ file = "{}", fast = {} }}]\n[[avatars]]\npreset = "female_small"\n'
+    plan.write_text(body.format(walking, "true"))
+    (case,) = read_plan(plan)
+    assert case.motion["fast"] is True
+    plan.write_text(body.format(walking, '"yes"'))
+    with pytest.raises(InputError, match=r"motions\[0\]\.fast"):
         read_plan(plan)
 
 

@@ -51,11 +51,12 @@ def test_repose_writes_every_output(tmp_path, capsys):
     records = json.loads((out / "quality.json").read_text())["records"]
     assert [r["pose"] for r in records] == ["walking"] * 2 + ["standing"]
     assert all(r["bone_rigidity_error_mm"] < 1e-6 for r in records)
-    # the body overlapping itself is counted on every frame; the skin contact ran for the pose,
-    # not for the motion's frames (by default)
+    # the body overlapping itself is counted on every frame; the skin contact ran for every
+    # frame (by default); the motion's first frame was finished, the next carried or finished
     assert all(isinstance(r[k], int) for r in records for k in ("skin_nodes_inside_body", "skin_faces_crossing"))
-    assert [r["skin_contact"] for r in records] == [False, False, True]
-    assert ["skin" in r["step_seconds"] for r in records] == [False, False, True]
+    assert all(r["skin_contact"] and "skin" in r["step_seconds"] and not r["fast"] for r in records)
+    assert records[0]["finishing"] == "full" and records[1]["finishing"] in ("carried", "full")
+    assert records[2]["finishing"] == "full"
     standing = records[-1]  # a pose gets the finishing pass: its volume restoration is reported per region
     assert all(set(z) == {"name", "before_mm3", "after_mm3", "offset_mm", "held"} for z in standing["volume_regions"])
     assert standing["volume_bulge_mm"] == max(
@@ -276,20 +277,20 @@ def test_reposition_in_one_call(tmp_path):
     assert bent.name == "pose" and bent.smoothed_nodes == 0 and (tmp_path / "skeleton.osim").is_file()
     moved = np.linalg.norm(bent.nodes_mm - model.nodes_mm, axis=1)
     assert moved.max() > 50.0  # the right leg moved
-    frames = iavca.reposition(model, motion=named_poses()["walking"], end_s=0.3, rate_hz=10.0)
+    frames = iavca.reposition(model, motion=named_poses()["walking"], end_s=0.3, rate_hz=10.0, fast=True)
     assert [f.name for f in frames] == [f"walking[{k}]" for k in range(len(frames))] and len(frames) >= 2
-    assert all(f.smoothed_nodes == 0 and f.quality.n_inverted == 0 for f in frames)
+    assert all(f.smoothed_nodes == 0 and f.quality.n_inverted == 0 and f.finishing == "none" for f in frames)
     with pytest.raises(InputError, match="say what to reposition to"):
         iavca.reposition(model)
     with pytest.raises(InputError, match="expected a pose or a motion, got 'both'"):
         iavca.reposition(model, "sitting", motion=named_poses()["walking"])
 
 
-def test_poses_are_smoothed_by_default_and_motions_not():
-    from iavca.repositioning.pipeline import for_poses
+def test_frames_are_finished_unless_fast():
+    from iavca.repositioning.pipeline import finishing_on
 
-    assert for_poses(is_motion=False) and not for_poses(is_motion=True)
-    assert for_poses(True, asked=True) and not for_poses(False, asked=False)
+    assert finishing_on() and not finishing_on(fast=True)
+    assert finishing_on(True, fast=True) and not finishing_on(False)
 
 
 def test_a_warm_started_repair_that_leaves_inverted_elements_is_redone_from_the_deformed_frame(tmp_path, monkeypatch):

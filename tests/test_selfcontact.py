@@ -181,14 +181,14 @@ def test_a_small_sitting_ends_with_no_skin_in_the_body_and_the_flag_leaves_it_ou
     np.testing.assert_array_equal(parted.nodes_mm[bone], without.nodes_mm[bone])
 
 
-def test_a_motions_frames_get_the_skin_contact_when_asked(tmp_path):
-    """A motion's frames (no finishing pass) skip the skin contact by default (``for_poses``) and
-    get it when asked: female_small (small) sitting as a motion's frame (6 skin nodes inside, 41
-    pairs crossing after its repair), parted."""
+def test_a_motions_frames_get_the_skin_contact_unless_fast(tmp_path):
+    """A motion's frames get the skin contact by default and not with ``fast``
+    (``finishing_on``): female_small (small) sitting as a motion's frame (6 skin nodes inside,
+    41 pairs crossing after its repair), parted."""
     from iavca.avatars.make import make
-    from iavca.repositioning.pipeline import for_poses, pose_frames, prepare
+    from iavca.repositioning.pipeline import finishing_on, pose_frames, prepare
 
-    assert for_poses(is_motion=False) and not for_poses(is_motion=True) and for_poses(True, asked=True)
+    assert finishing_on() and not finishing_on(fast=True) and finishing_on(True, fast=True)
     rep = prepare(make(preset="female_small", resolution="small"), tmp_path)
     values = pose_frames(rep.skeleton, "sitting")[1][0].values
     plain, parted = (next(rep.poses([values], ["f"], skin_contact=asked)) for asked in (False, True))

@@ -130,8 +130,9 @@ def test_cli_repose_with_a_users_model(models, tmp_path, capsys):
     )
     out = tmp_path / "out"
     args = ["repose", "preset:female_small", "--resolution", "small", "--osim", str(models["Rajagopal2016"])]
-    assert main([*args, "--motion", str(tmp_path / "m.mot"), "-o", str(out)]) == 0
-    assert not any(r["skin_contact"] for r in json.loads((out / "quality.json").read_text())["records"])
+    assert main([*args, "--motion", str(tmp_path / "m.mot"), "--fast", "-o", str(out)]) == 0
+    records = json.loads((out / "quality.json").read_text())["records"]
+    assert not any(r["skin_contact"] for r in records) and all(r["finishing"] == "none" and r["fast"] for r in records)
     printed = capsys.readouterr().out
     assert "follow deg" in printed
     q = json.loads((out / "quality.json").read_text())

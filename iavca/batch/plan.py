@@ -26,7 +26,7 @@ from ..errors import InputError
 SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]{0,63}")
 TOP_KEYS = {"resolution", "deformers", "poses", "motions", "outputs", "avatars"}
 AVATAR_KEYS = {"name", "preset", "spec", "file"}
-MOTION_KEYS = {"file", "map", "stride", "osim"}
+MOTION_KEYS = {"file", "map", "stride", "osim", "fast"}
 OUTPUT_KEYS = {"vtu", "png"}
 
 EXAMPLE_PLAN = """\
@@ -37,6 +37,7 @@ poses = ["sitting", "squatting"]  # named poses: standing, walking, running, sit
 
 # motions = [{ file = "walk.mot", map = "rajagopal", stride = 2 }]   # paths relative to this file
 # motions = [{ file = "squat.mot", osim = "LaiUhlrich2022_scaled.osim" }]  # driven by its own model
+# motions = [{ file = "walk.mot", fast = true }]   # skinning and repair only, as iavca repose --fast
 
 [outputs]
 vtu = true                      # the repositioned model of each pose (motions: XDMF series)
@@ -218,6 +219,8 @@ def read_plan(path: str | Path) -> list[Case]:
             if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
                 raise check.fail("not a stride", f"motions[{k}].stride", "a whole number >= 1", stride)
             motion["stride"] = stride
+        if "fast" in m:
+            motion["fast"] = check.boolean(m["fast"], f"motions[{k}].fast")
         motions.append(motion)
     if not poses and not motions:
         raise check.fail("the plan has no poses and no motions", "poses", "at least one pose or motion", "none")

@@ -30,7 +30,7 @@ from pathlib import Path
 from ..avatars.load import load_avatar
 from ..errors import InputError
 from ..io.atomic import atomic_outputs
-from ..repositioning.pipeline import for_poses, stream_positions
+from ..repositioning.pipeline import finishing_on, stream_positions
 from ..repositioning.targets import quality_targets
 from .plan import EXAMPLE_PLAN, Case, read_plan  # noqa: F401 - EXAMPLE_PLAN and read_plan: the batch's API
 
@@ -114,14 +114,14 @@ def run_avatar(cases: list[Case], out: str) -> list[dict]:
     if not todo:
         return []
     start = time.perf_counter()
-    from ..repositioning.pipeline import for_poses, prepare
+    from ..repositioning.pipeline import prepare
 
     summaries = []
     try:
         model = load_avatar(todo[0].avatar, todo[0].resolution)
         work = out / "cases" / f".{todo[0].avatar_name}__{todo[0].deformer.replace('+', '-')}.fit-{os.getpid()}"
         work.mkdir(parents=True, exist_ok=True)
-        finishing = any(for_poses(c.motion is not None) for c in todo)
+        finishing = any(finishing_on(fast=_fast(c)) for c in todo)
         rep = prepare(model, work, deformer=todo[0].deformer, finishing=finishing)
         fit_s = time.perf_counter() - start
     except Exception as exc:  # noqa: BLE001 - recorded per case; the batch goes on
@@ -151,13 +151,15 @@ def _run_case(case: Case, rep):
         times, frames = motion_frames(
             rep.skeleton, case.motion["file"], map_name=coordinate_map, stride=int(case.motion.get("stride", 1))
         )
-    is_motion = case.motion is not None
+    finishing = finishing_on(fast=_fast(case))
     return times, rep.poses(
-        (f.values for f in frames),
-        [case.what] * len(frames),
-        improve=for_poses(is_motion),
-        skin_contact=for_poses(is_motion),
+        (f.values for f in frames), [case.what] * len(frames), improve=finishing, skin_contact=finishing
     )
+
+
+def _fast(case: Case) -> bool:
+    """Whether a case's frames get skinning and repair only (a motion's ``fast = true``)."""
+    return bool(case.motion is not None and case.motion.get("fast", False))
 
 
 def _write_case(
@@ -183,7 +185,8 @@ def _write_case(
         _write_outputs(case, tmp, model, times, stream_positions(results, frames, keep_positions=bool(case.pose)))
         worst = worst_quality(frames)
         timings = {**timings, "case_s": time.perf_counter() - started if started else 0.0}
-        meta.update(quality=worst, frames=len(frames), timings=timings)
+        finishing = {how: sum(f.finishing == how for f in frames) for how in ("full", "carried", "none")}
+        meta.update(quality=worst, frames=len(frames), finishing=finishing, timings=timings)
         summary.update(frames=len(frames), **worst, seconds=round(timings["case_s"], 2))
     else:
         meta.update(error="".join(traceback.format_exception_only(type(error), error)).strip(), timings=timings)

@@ -137,13 +137,13 @@ def _repose(args: argparse.Namespace, out: Path, start: float) -> int:
     from ..io import write_model
     from ..io.atomic import write_text_atomic
     from ..io.xdmf_series import write_series
-    from ..repositioning.pipeline import for_poses, prepare, stream_positions
+    from ..repositioning.pipeline import finishing_on, prepare, stream_positions
 
     workers = args.workers
     model = load_avatar(args.avatar, args.resolution)
     body_map = args.map if args.osim is not None else None  # ignored for iavca's own skeleton
-    finishing = for_poses(bool(args.motion), args.improve)
-    rep = prepare(model, out, deformer=args.deformer, osim=args.osim, body_map=body_map, finishing=finishing)
+    improve, skin_contact = finishing_on(args.improve, args.fast), finishing_on(args.skin_contact, args.fast)
+    rep = prepare(model, out, deformer=args.deformer, osim=args.osim, body_map=body_map, finishing=improve)
     from ..skeleton.model import clamping
 
     records, rows, failed, clamped = [], [], [], {}
@@ -165,9 +165,9 @@ def _repose(args: argparse.Namespace, out: Path, start: float) -> int:
                 (r.values for r in resolved),
                 labels,
                 workers=workers if is_motion else 1,
-                improve=for_poses(is_motion, args.improve),
+                improve=improve,
                 restore_volume=args.volume,
-                skin_contact=for_poses(is_motion, args.skin_contact),
+                skin_contact=skin_contact,
             )
             positions = stream_positions(frames, results, keep_positions=not is_motion, after=advance)
             if is_motion:
@@ -184,7 +184,9 @@ def _repose(args: argparse.Namespace, out: Path, start: float) -> int:
                     "time_s": times[k],
                     "inverted_before_repair": fr.inverted_before_repair,
                     "seconds": fr.seconds,
-                    "skin_contact": for_poses(is_motion, args.skin_contact),
+                    "finishing": fr.finishing,
+                    "fast": args.fast,
+                    "skin_contact": skin_contact,
                     "step_seconds": dict(fr.step_seconds),
                     "skin_repair_mm": fr.skin_repair_mm,
                     "smoothed_nodes": fr.smoothed_nodes,
@@ -285,7 +287,10 @@ def add_parser(sub) -> None:
     )
     p.add_argument("avatar", help="preset:NAME or a labelled model file (joint_centre: node sets, or bones)")
     p.add_argument(
-        "--pose", action="append", help="a named pose: standing, walking, running, sitting, squatting (repeatable)"
+        "--pose",
+        action="append",
+        help="a named pose: standing, walking, running, sitting, squatting, deep_squat, cross_legged, arm_raise, "
+        "reaching_overhead, arms_crossed (repeatable; a motion's middle frame)",
     )
     p.add_argument("--motion", type=Path, help="an OpenSim .mot motion")
     p.add_argument(
@@ -327,7 +332,8 @@ def add_parser(sub) -> None:
         "--improve",
         action=argparse.BooleanOptionalAction,
         default=None,
-        help="end with the finishing pass: relax, optimize, restore volume, smooth (default: poses yes, motions no)",
+        help="end with the finishing pass: relax, optimize, restore volume, smooth (default yes; a motion's frames "
+        "after the first start from the frame before's and finish only where that misses a target)",
     )
     p.add_argument(
         "--volume",
@@ -339,8 +345,14 @@ def add_parser(sub) -> None:
         "--skin-contact",
         action=argparse.BooleanOptionalAction,
         default=None,
-        help="keep the skin out of the body where a fold makes it overlap itself (default: poses yes, motions no; "
-        "3-6 s a standard frame where it does)",
+        help="keep the skin out of the body where a fold makes it overlap itself (default yes; 3-6 s a standard "
+        "pose where it does)",
+    )
+    p.add_argument(
+        "--fast",
+        action="store_true",
+        help="skinning, the repair and the needle lift only: no finishing pass, no skin contact unless asked "
+        "(~0.5 s a standard frame; the records say finishing=none)",
     )
     p.add_argument("--k", action="store_true", help="also write each pose as an LS-DYNA deck (POSE.k)")
     p.add_argument("--split", action="store_true", help="with --k: the Parts/Elements/Nodes layout in POSE/")

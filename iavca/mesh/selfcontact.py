@@ -171,6 +171,7 @@ def uncross_skin(
     min_altitude_mm: float,
     min_dihedral_deg: float,
     rounds: int = UNCROSS_ROUNDS,
+    pairs: np.ndarray | None = None,
 ) -> Uncrossed:
     """Move the corners of crossing skin triangles, one at a time, to where their triangles
     cross fewer others: what the contact relaxation leaves where a fold's skin is pinched
@@ -185,7 +186,8 @@ def uncross_skin(
     (``tets`` (M, 4), ``node_elements`` their adjacency) has the best worst shape, among the trials allowed by
     the needle relocation's rules (:mod:`iavca.mesh.relocate`: no element inverts, none that
     met ``min_altitude_mm`` / ``min_dihedral_deg`` falls below them, no scaled Jacobian below
-    0.8 of the smaller of its own and 0.05); ``rounds`` passes."""
+    0.8 of the smaller of its own and 0.05); ``rounds`` passes. ``pairs`` (K, 2): the crossing
+    pairs of ``nodes_mm`` if the caller has counted them (:func:`~iavca.mesh.overlap.crossing_faces`)."""
     from .kernels import count_crossings
     from .kernels import node_elements as face_map
 
@@ -194,7 +196,7 @@ def uncross_skin(
     faces = np.ascontiguousarray(faces, dtype=np.int64)
     indptr, indices = face_map(faces, len(x))
     a0, d0 = float(min_altitude_mm), float(np.radians(min_dihedral_deg))
-    before = pairs = crossing_faces(x, faces)
+    before = pairs = crossing_faces(x, faces) if pairs is None else pairs
     moved: set[int] = set()
     for _ in range(rounds):
         if not len(pairs):

@@ -39,7 +39,7 @@ from ..anatomy.parts import Parts
 from ..mesh.contact import MARGIN_EDGES, BoneSurface, Obstacles
 from ..mesh.metrics import needle_elements
 from ..mesh.model import FEModel
-from ..mesh.overlap import crossing_faces
+from ..mesh.overlap import crossing_faces, skin_inside_body
 from ..mesh.quality import scaled_jacobians
 from ..mesh.relocate import relocate_needles
 from ..mesh.selfcontact import SkinAndBones, SkinContact, overlapping_skin, uncross_skin
@@ -329,10 +329,20 @@ class Gate:
         the skin as an obstacle for itself and what that inverts is repaired
         (:meth:`_separated`, through :meth:`holding_pushed`), kept if it leaves fewer such nodes
         and :meth:`_within_targets`; then the skin triangles still crossing are uncrossed node
-        by node (:meth:`uncrossed`: a pinched crease the planes cannot part). Up to
+        by node (:meth:`uncrossed`: a pinched crease the planes cannot part); up to
+        ``skin_uncross_first_nodes`` overlapping nodes are uncrossed first. Up to
         ``skin_contact_rounds`` rounds; none when more than ``skin_contact_max_nodes`` skin nodes
         overlap (logged; the record counts them). Not kept when nothing overlaps."""
-        s, current, known = self.settings, frame, None  # known: what the last round left, if still so
+        s, current, faces = self.settings, frame, self.model.boundary_faces
+        pairs = crossing_faces(frame.nodes_mm, faces)
+        # what the last step left overlapping, as overlapping_skin counts it (None: count again)
+        known = np.union1d(skin_inside_body(self.model, frame.nodes_mm), faces[pairs])
+        if 0 < known.size <= s.skin_uncross_first_nodes:
+            current = self.uncrossed(frame, pairs)
+            if current is not frame:
+                left = overlapping_skin(self.model, current.nodes_mm)
+                log.info("skin contact: %d skin nodes overlapping -> %d by the uncrossing", known.size, left.size)
+                known = left
         for _ in range(s.skin_contact_rounds):
             offenders = overlapping_skin(self.model, current.nodes_mm) if known is None else known
             if not offenders.size:
@@ -365,14 +375,16 @@ class Gate:
             known = left if current is result.frame else None  # the uncrossing moved nothing
         return StepResult(current, current is not frame)
 
-    def uncrossed(self, frame: Frame) -> Frame:
+    def uncrossed(self, frame: Frame, pairs: np.ndarray | None = None) -> Frame:
         """``frame`` with the skin triangles that cross each other uncrossed node by node
         (:func:`~iavca.mesh.selfcontact.uncross_skin`: soft nodes, each within its mean edge
         length, keeping the needle bounds; :meth:`holding_pushed`), or ``frame`` itself when
         none cross, more than ``skin_uncross_max_pairs`` do (logged; the record counts them) or
-        that is not kept."""
+        that is not kept. ``pairs`` (K, 2): the crossing pairs of ``frame`` if counted already."""
         s = self.settings
-        crossing = len(crossing_faces(frame.nodes_mm, self.model.boundary_faces))
+        if pairs is None:
+            pairs = crossing_faces(frame.nodes_mm, self.model.boundary_faces)
+        crossing = len(pairs)
         if not crossing or crossing > s.skin_uncross_max_pairs:
             if crossing:
                 log.info(
@@ -392,6 +404,7 @@ class Gate:
                 self.edges_mm_,
                 min_altitude_mm=s.needle_altitude_mm,
                 min_dihedral_deg=s.needle_dihedral_deg,
+                pairs=pairs,
             )
             return done.nodes_mm, ()
 
@@ -414,6 +427,26 @@ class Gate:
         return poor[0] <= max(poor_target, poor[1] + SHARE_BELOW_SLACK) and volume[0] <= max(
             volume_target, volume[1] + SOFT_VOLUME_SLACK
         )
+
+    def meets_targets(self, frame: Frame, finished: tuple[float, float] | None = None) -> bool:
+        """Whether ``frame`` meets the targets the finishing pass is for: no element inverted,
+        no soft node inside bone (as the quality report counts them), and its share below the
+        assessor's threshold and its soft-tissue volume change within their targets
+        (:attr:`targets_`) or, if the finishing pass could not reach those, within
+        ``SHARE_BELOW_SLACK`` / ``SOFT_VOLUME_SLACK`` of what it reached (``finished``: (share,
+        magnitude of the volume change) of the last frame it finished). A motion's frame carried
+        from the one before (:mod:`.carry`) that does needs no finishing pass of its own."""
+        if np.any(frame.scaled_jacobians <= 0.0):
+            return False
+        poor_target, volume_target = self.targets_
+        if finished is not None:
+            poor_target = max(poor_target, finished[0] + SHARE_BELOW_SLACK)
+            volume_target = max(volume_target, finished[1] + SOFT_VOLUME_SLACK)
+        poor = np.count_nonzero(frame.scaled_jacobians < self.assessor.sj_threshold) / max(self.model.n_elements, 1)
+        if poor > poor_target or abs(self.assessor.soft_volume_change(frame.shapes)) > volume_target:
+            return False
+        rigid = frame.shapes.deviation <= RIGID_TOL_MM
+        return not self.assessor.bone_test.inside(frame.nodes_mm, frame.transforms, rigid).size
 
     def _separated(self, frame: Frame, offenders: np.ndarray, hold: np.ndarray) -> Frame:
         """One relaxation of :meth:`separate_skin` around ``offenders`` (K,), ``hold`` (H,)
@@ -457,6 +490,13 @@ class Gate:
                 settings=s,
             ),
         )
+
+    def touch_up(self, frame: Frame) -> Frame:
+        """``frame`` after the finishing pass's :meth:`optimize` and :meth:`smooth` without its
+        relaxation and volume restoration: a motion's frame carried from the one before whose
+        elements have drifted below the targets (the shoulder while the arm rises) needs its
+        poor elements improved, not its whole soft tissue relaxed again."""
+        return self.smooth(self.optimize(frame).frame).frame
 
     def optimize(self, frame: Frame) -> StepResult:
         """The elements below their aim (:attr:`optimize_target_`) optimized by the repair's

@@ -23,6 +23,7 @@ import logging
 import time
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -33,6 +34,7 @@ from ..deform import Deformer
 from ..errors import InputError
 from ..mesh.model import FEModel
 from ..skeleton.posemap import PoseMapper
+from .carry import Correction, leading_segments, node_rotations
 from .fidelity import BoneFits, Fidelity, measure
 from .frame import Frame, Laps
 from .gate import Gate
@@ -77,6 +79,13 @@ class FrameResult:
     #: ``optimize``, ``volume`` and ``smooth`` (when they ran), ``skin`` (the skin contact),
     #: ``needles``, ``assess``
     step_seconds: Mapping[str, float] = field(default_factory=dict)
+    #: how the frame was finished: ``"full"`` (the finishing pass), ``"carried"`` (a motion's
+    #: frame that met the targets from the frame before's correction, :mod:`.carry`) or
+    #: ``"none"`` (skinning, repair and the needle lift only: ``--fast``, or ``improve`` off)
+    finishing: str = "none"
+    #: the gate's correction of this frame, for the next frame of a motion to start from
+    #: (None when the frame was not finished)
+    correction: Correction | None = None
 
     @property
     def bulge_mm(self) -> float:
@@ -86,7 +95,7 @@ class FrameResult:
     def without_positions(self) -> FrameResult:
         """This result without its node positions and repair offsets (what a motion keeps of
         a frame once its positions are written)."""
-        return replace(self, nodes_mm=np.zeros((0, 3)), repair_moves=FrameResult.repair_moves)
+        return replace(self, nodes_mm=np.zeros((0, 3)), repair_moves=FrameResult.repair_moves, correction=None)
 
 
 @dataclass(frozen=True, eq=False)
@@ -141,12 +150,15 @@ class Repositioner:
     ) -> FrameResult:
         """Reposition to model coordinate values (SI units, as :meth:`Skeleton.resolve`).
 
-        :param warm_start: the previous frame of a motion: its repair offsets are tried as the
-            starting point of this frame's repair (kept only if they leave fewer elements to
-            untangle), which makes a smooth motion's repairs short.
-        :param improve: end with the finishing pass (a single pose,
-            :meth:`iavca.repositioning.gate.Gate.finish`): the soft tissue's interior relaxed,
-            its poor elements optimized, its volume restored, then smoothed.
+        :param warm_start: the previous frame of a motion. With ``improve``, if it was finished
+            its correction is laid onto this frame (:mod:`.carry`): if that meets the finishing
+            pass's targets (:meth:`Gate.meets_targets`, after a repair where it leaves elements
+            inverted) the frame needs no finishing pass (``finishing="carried"``). Else its
+            repair offsets are tried as the starting point of this frame's repair (kept only if
+            they leave fewer elements to untangle), which makes a smooth motion's repairs short.
+        :param improve: end with the finishing pass (:meth:`iavca.repositioning.gate.Gate.finish`,
+            unless carried from ``warm_start``): the soft tissue's interior relaxed, its poor
+            elements optimized, its volume restored, then smoothed.
         :param restore_volume: with ``improve``, restore the volume (else only smooth).
         :param skin_contact: keep the skin out of the body where it overlaps itself
             (:meth:`iavca.repositioning.gate.Gate.separate_skin`, 3-6 s at standard where a
@@ -163,36 +175,54 @@ class Repositioner:
         frame = Frame(deformed, self.assessor.shapes(deformed, transforms), transforms)
         inverted = int(np.sum(frame.scaled_jacobians <= 0.0))
         lap("deform")
+        rotations = node_rotations(transforms, self.parts.segmentation.segments, self.leading_) if improve else None
+        carried = None
+        if improve and warm_start is not None and warm_start.correction is not None:
+            carried = self._carried(frame, warm_start.correction, rotations, name)
+            lap("carry")
         skin_moved, moves = 0.0, FrameResult.repair_moves
-        if inverted and repair:
-            nodes = self.gate.repair(frame, warm_start.repair_moves if warm_start is not None else None)
-            moved = np.flatnonzero(np.any(nodes != deformed, axis=1))
-            moves = (moved, nodes[moved] - deformed[moved])
-            frame = Frame(nodes, self.assessor.moved(frame.shapes, nodes, transforms, moved), transforms)
-        lap("repair")
-        smoothed, zones, bulge = 0, (), None
-        if improve:
-            finished = self.gate.finish(frame, restore_volume)
-            frame, smoothed, zones, bulge = finished.frame, finished.smoothed_nodes, finished.zones, finished.bulge_mm
-            lap.seconds.update(finished.step_seconds)
-            lap.restart()
+        smoothed, zones, bulge, finishing = 0, (), None, "none"
+        if carried is not None:
+            frame, moves, finishing = carried, warm_start.repair_moves, "carried"
+            bulge = warm_start.correction.bulge_onto(rotations)
+        else:
+            if inverted and repair:
+                nodes = self.gate.repair(frame, warm_start.repair_moves if warm_start is not None else None)
+                moved = np.flatnonzero(np.any(nodes != deformed, axis=1))
+                moves = (moved, nodes[moved] - deformed[moved])
+                frame = Frame(nodes, self.assessor.moved(frame.shapes, nodes, transforms, moved), transforms)
+            lap("repair")
+            if improve:
+                finished = self.gate.finish(frame, restore_volume)
+                frame, smoothed, zones = finished.frame, finished.smoothed_nodes, finished.zones
+                bulge = finished.bulge_mm
+                lap.seconds.update(finished.step_seconds)
+                lap.restart()
+                finishing = "full"
         if skin_contact:
             frame = self.gate.separate_skin(frame).frame
             lap("skin")
-        frame = self.gate.lift_needles(frame).frame
+        lifted = self.gate.lift_needles(frame).frame
         lap("needles")
-        if skin_contact:  # a needle's lift can make two skin triangles cross again
-            frame = self.gate.uncrossed(frame)
+        skin = self.model.boundary_nodes
+        if skin_contact and np.any(lifted.nodes_mm[skin] != frame.nodes_mm[skin]):
+            lifted = self.gate.uncrossed(lifted)  # a needle's lift can make two skin triangles cross again
             lap("skin")
+        frame = lifted
         nodes = frame.nodes_mm
         if nodes is not deformed:  # how far the gate moved a skin node from where it was meant to be
-            skin = self.model.boundary_nodes
             meant = deformed[skin] if bulge is None else deformed[skin] + bulge[skin]
             skin_moved = float(np.linalg.norm(nodes[skin] - meant, axis=1).max())
         quality = self.assessor.assess(nodes, transforms, shapes=frame.shapes, overlap=True)
         if quality.n_inverted:
             log.warning("%s: %d inverted elements remain after repair", name or "frame", quality.n_inverted)
         fidelity = None if self.bone_fits is None else measure(self.bone_fits, self.driver, driven, nodes)
+        correction = None
+        if improve:
+            finished = (quality.share_sj_below_threshold, abs(quality.soft_volume_change))
+            if carried is not None:
+                finished = warm_start.correction.finished
+            correction = Correction.of(nodes, deformed, rotations, finished, bulge)
         lap("assess")
         return FrameResult(
             name,
@@ -206,7 +236,34 @@ class Repositioner:
             zones,
             fidelity,
             lap.seconds,
+            finishing,
+            correction,
         )
+
+    @cached_property
+    def leading_(self) -> np.ndarray:
+        """(N,) the segment each node follows most (:func:`~iavca.repositioning.carry.leading_segments`)."""
+        return leading_segments(self.parts.segmentation)
+
+    def _carried(self, deformed: Frame, correction: Correction, rotations: np.ndarray, name: str) -> Frame | None:
+        """The ``deformed`` frame with the previous frame's ``correction`` laid on, its nodes'
+        segments turned by ``rotations`` (N, 3, 3; :mod:`.carry`), repaired where that leaves
+        elements inverted (the bones as obstacles), if it then meets the finishing pass's
+        targets (:meth:`Gate.meets_targets`), or does after :meth:`Gate.touch_up`; else None
+        (logged)."""
+        gate = self.gate
+        frame = gate.moved(deformed, correction.onto(deformed.nodes_mm, rotations))
+        if np.any(frame.scaled_jacobians <= 0.0):
+            frame = gate.repaired(frame, gate.obstacles(frame))
+        if gate.meets_targets(frame, correction.finished):
+            return frame
+        if not np.any(frame.scaled_jacobians <= 0.0):
+            frame = gate.touch_up(frame)
+            if gate.meets_targets(frame, correction.finished):
+                log.info("%s: the correction carried on, optimized and smoothed, meets the targets", name or "frame")
+                return frame
+        log.info("%s: the previous frame's correction misses the targets here: finishing the frame", name or "frame")
+        return None
 
     def poses(
         self,
@@ -322,10 +379,11 @@ def named_poses_refused(field: str, names: str) -> InputError:
     )
 
 
-def for_poses(is_motion: bool, asked: bool | None = None) -> bool:
-    """Whether a frame gets a step that costs seconds a frame (the finishing pass, the skin
-    contact): ``asked`` if given, else for a pose and not for a motion's frames."""
-    return (not is_motion) if asked is None else bool(asked)
+def finishing_on(asked: bool | None = None, fast: bool = False) -> bool:
+    """Whether frames get the steps that cost time (the finishing pass, the skin contact):
+    ``asked`` if given, else unless ``fast`` (a motion's frames then carry the correction of
+    the frame before, :mod:`.carry`, and finish only where that misses the targets)."""
+    return (not fast) if asked is None else bool(asked)
 
 
 def avatar_mass_kg(model: FEModel) -> float:
@@ -481,6 +539,7 @@ def reposition(
     workers: int = 1,
     restore_volume: bool = True,
     skin_contact: bool | None = None,
+    fast: bool = False,
 ) -> list[FrameResult]:
     """Reposition an avatar to one pose or through a motion, in one call (:func:`prepare`, then
     :meth:`Repositioner.poses`; use those to stream a long motion instead of keeping it).
@@ -498,10 +557,14 @@ def reposition(
     :param body_map: with a user's model, its body map (default: detected); ``map_name`` is then
         not used (the motion is in the model's own coordinates).
     :param improve: end each frame's quality gate with the finishing pass, the soft-tissue
-        volume restored and the smoothing pass (default: for a pose, not for a motion).
+        volume restored and the smoothing pass (a motion's frames after the first carry the
+        frame before's correction and finish only where that misses the targets; default: yes
+        unless ``fast``).
     :param restore_volume: with the finishing pass, restore the volume (else only smooth).
     :param skin_contact: keep the skin out of the body where it overlaps itself
-        (:meth:`Repositioner.pose`; default: for a pose, not for a motion: 3-6 s a standard frame).
+        (:meth:`Repositioner.pose`; default: yes unless ``fast``).
+    :param fast: the defaults of ``improve`` and ``skin_contact`` off: skinning, the repair and
+        the needle lift only (~0.5 s a standard frame; the targets are not held).
     :param workdir: where the scaled skeleton is written (default: a temporary directory,
         removed afterwards).
     :returns: one :class:`FrameResult` per frame: node positions (N, 3) mm and quality.
@@ -527,7 +590,7 @@ def reposition(
             deformer=deformer,
             osim=osim,
             body_map=body_map,
-            finishing=for_poses(motion is not None, improve),
+            finishing=finishing_on(improve, fast),
         )
         if rep.user_model:
             map_name = None
@@ -547,8 +610,8 @@ def reposition(
                 [f.values for f in frames],
                 names,
                 workers=workers,
-                improve=for_poses(motion is not None, improve),
+                improve=finishing_on(improve, fast),
                 restore_volume=restore_volume,
-                skin_contact=for_poses(motion is not None, skin_contact),
+                skin_contact=finishing_on(skin_contact, fast),
             )
         )

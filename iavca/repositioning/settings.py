@@ -111,6 +111,11 @@ class GateSettings:
     #: pairs crossing than this is not uncrossed (the squat's 1,608: 1,382 left, 121 nodes moved)
     skin_contact_max_nodes: int = 1000
     skin_uncross_max_pairs: int = 300
+    #: up to this many skin nodes overlapping are first uncrossed node by node, and relaxed
+    #: only if that leaves some: a motion's frame carried from the one before overlaps at a
+    #: few nodes where the relaxation's zone costs ~0.9 s and left more than it found
+    #: (male_average's standard walking, 8 -> 20) while the uncrossing took ~0.25 s
+    skin_uncross_first_nodes: int = 120
 
     # -- the needle relocation (every frame) ---------------------------------------------------
     #: the elements below either bound (an explicit solver's time step: smallest altitude over
