@@ -91,7 +91,8 @@ def points_strictly_inside(points: np.ndarray, nodes_mm: np.ndarray, tets: np.nd
     cells = np.minimum(np.floor((points - low) / cell_mm).astype(np.int64), shape - 1)
     flat = (cells[:, 2] * shape[1] + cells[:, 1]) * shape[0] + cells[:, 0]
     order = np.argsort(flat, kind="stable")
-    start = np.searchsorted(flat[order], np.arange(int(shape.prod()) + 1))
+    start = np.zeros(int(shape.prod()) + 1, np.int64)
+    np.cumsum(np.bincount(flat, minlength=len(start) - 1), out=start[1:])
     points_strictly_in_tets(
         points,
         np.ascontiguousarray(nodes_mm, dtype=np.float64),
