@@ -48,9 +48,11 @@ bench: install
 
 # The report's case studies (Figure 11): the four preset avatars at standard resolution, each
 # from standing to walking, running, sitting and squatting, on two dask workers; demo/ gets one
-# directory per case (.vtu, .png, case.json), summary.csv, summary.png and contact_sheet.png.
+# directory per case (.vtu, .png, case.json), summary.csv, summary.png and contact_sheet.png;
+# then male_average in the five poses of the shoulder and the deep folds, in demo/extreme_poses/.
 demo: install
 	$(BIN)/iavca batch docs/examples/demo_case_studies.toml -o demo --workers 2
+	$(BIN)/iavca batch docs/examples/demo_extreme_poses.toml -o demo/extreme_poses --workers 2
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -10,9 +10,13 @@ positions and a :class:`FrameResult`.
 
 Quality gate: a frame with inverted elements is repaired by moving soft-tissue nodes (bones and
 skin fixed), then, for the elements still inverted, their skin nodes too, within bounds of a few
-edge lengths (:func:`iavca.repositioning.repair.repair_frame`); bone nodes never move. A single
-pose then gets the finishing pass (:meth:`iavca.repositioning.gate.Gate.finish`), and every
-frame ends with its needle elements relocated (:meth:`~iavca.repositioning.gate.Gate.lift_needles`). What cannot be
+edge lengths (:func:`iavca.repositioning.repair.repair_frame`); bone nodes never move. A pose
+then gets the finishing pass (:meth:`iavca.repositioning.gate.Gate.finish`); a motion's frames
+after the first start from the frame before's correction (:mod:`.carry`) and finish only where
+that misses the targets. Every frame then gets the skin contact
+(:meth:`~iavca.repositioning.gate.Gate.separate_skin`) and ends with its needle elements
+relocated (:meth:`~iavca.repositioning.gate.Gate.lift_needles`); ``fast`` keeps skinning,
+repair and the needle lift only. What cannot be
 repaired stays counted in the result, and the caller decides (the CLI exits non-zero in
 ``--strict`` mode and says so loudly).
 """
