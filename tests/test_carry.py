@@ -55,8 +55,8 @@ def test_leading_segments_follow_the_largest_weight(walking):
 
 
 def test_a_motions_frames_each_meet_the_targets_and_match_a_cold_start(walking):
-    """Six walking frames: the first finished, the next carried (each well under the first's
-    time); every frame 0 inverted, 0 soft nodes in bone, 0 skin nodes inside the body and 0
+    """Six walking frames: the first finished, the next carried (none runs the finishing
+    pass's steps); every frame 0 inverted, 0 soft nodes in bone, 0 skin nodes inside the body and 0
     crossing skin triangles, its share below 0.2 and volume change within the targets or the
     gate's slack of what the finishing pass reached (the small avatar starts at 1.28 %, above
     the 1 % the standard ones meet). Each carried frame, finished from scratch instead, meets
@@ -73,7 +73,8 @@ def test_a_motions_frames_each_meet_the_targets_and_match_a_cold_start(walking):
         assert q.share_sj_below_threshold <= share_bound and abs(q.soft_volume_change) <= volume_bound
         assert q.min_altitude_mm >= 0.3 and f.correction is not None
     carried = [k for k, f in enumerate(frames) if f.finishing == "carried"]
-    assert max(frames[k].seconds for k in carried) < frames[0].seconds
+    finishing_steps = {"relax", "optimize", "volume", "smooth"}
+    assert all(not finishing_steps & set(frames[k].step_seconds) for k in carried)  # no finishing pass ran
     for k in carried[:2]:
         cold = rep.pose(values[k], "cold", improve=True, skin_contact=True)
         warm = frames[k].quality

@@ -56,12 +56,15 @@ def crossing_corners(nodes_mm: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return np.unique(faces[crossing_faces(nodes_mm, faces)])
 
 
-def overlapping_skin(model: FEModel, nodes_mm: np.ndarray) -> np.ndarray:
+def overlapping_skin(model: FEModel, nodes_mm: np.ndarray, pairs: np.ndarray | None = None) -> np.ndarray:
     """(K,) sorted: the skin nodes of ``model`` at ``nodes_mm`` (N, 3) strictly inside one of
     its elements (:func:`iavca.mesh.overlap.skin_inside_body`) or at a corner of a skin
-    triangle crossing another (:func:`crossing_corners`)."""
+    triangle crossing another (:func:`crossing_corners`; ``pairs`` (P, 2): the crossing pairs
+    of ``model.boundary_faces`` there if the caller has counted them)."""
     x = np.ascontiguousarray(nodes_mm, dtype=np.float64)
-    return np.union1d(skin_inside_body(model, x), crossing_corners(x, model.boundary_faces))
+    faces = model.boundary_faces
+    corners = crossing_corners(x, faces) if pairs is None else np.unique(faces[pairs])
+    return np.union1d(skin_inside_body(model, x), corners)
 
 
 @dataclass(frozen=True, eq=False)

@@ -39,7 +39,7 @@ from ..anatomy.parts import Parts
 from ..mesh.contact import MARGIN_EDGES, BoneSurface, Obstacles
 from ..mesh.metrics import needle_elements
 from ..mesh.model import FEModel
-from ..mesh.overlap import crossing_faces, skin_inside_body
+from ..mesh.overlap import crossing_faces
 from ..mesh.quality import scaled_jacobians
 from ..mesh.relocate import relocate_needles
 from ..mesh.selfcontact import SkinAndBones, SkinContact, overlapping_skin, uncross_skin
@@ -123,14 +123,15 @@ class Gate:
         changed = np.flatnonzero(np.any(after_mm != frame.nodes_mm, axis=1))
         return Frame(after_mm, self.assessor.moved(frame.shapes, after_mm, frame.transforms, changed), frame.transforms)
 
+    def in_bone(self, frame: Frame) -> np.ndarray:
+        """(K,) the soft nodes of ``frame`` inside a bone, as the quality report counts them (a
+        node moving rigidly with its own segment is not tested against that segment's bone)."""
+        return self.assessor.bone_test.inside(frame.nodes_mm, frame.transforms, frame.shapes.deviation <= RIGID_TOL_MM)
+
     def pushed_into_bone(self, frame: Frame, after: Frame) -> np.ndarray:
         """(K,) the soft nodes inside bone in ``after`` that were not in ``frame``: a skinned mesh
         has no contact, and in a squat the belly's skin lies on the flexed thigh, near its femur."""
-        test = self.assessor.bone_test
-        return np.setdiff1d(
-            test.inside(after.nodes_mm, after.transforms, after.shapes.deviation <= RIGID_TOL_MM),
-            test.inside(frame.nodes_mm, frame.transforms, frame.shapes.deviation <= RIGID_TOL_MM),
-        )
+        return np.setdiff1d(self.in_bone(after), self.in_bone(frame))
 
     def obstacles(self, frame: Frame) -> Obstacles:
         """The bones posed in ``frame`` as obstacles for the soft tissue (:mod:`iavca.mesh.contact`):
@@ -141,7 +142,7 @@ class Gate:
         relaxation; with only newly inside nodes kept out, one stayed to the end). Margins
         ``contact.MARGIN_EDGES`` of each node's mean edge length."""
         test = self.assessor.bone_test
-        counted = test.inside(frame.nodes_mm, frame.transforms, frame.shapes.deviation <= RIGID_TOL_MM)
+        counted = self.in_bone(frame)
         already = np.setdiff1d(test.inside(frame.nodes_mm, frame.transforms), counted, assume_unique=True)
 
         def inside(positions: np.ndarray) -> np.ndarray:
@@ -333,10 +334,9 @@ class Gate:
         ``skin_uncross_first_nodes`` overlapping nodes are uncrossed first. Up to
         ``skin_contact_rounds`` rounds; none when more than ``skin_contact_max_nodes`` skin nodes
         overlap (logged; the record counts them). Not kept when nothing overlaps."""
-        s, current, faces = self.settings, frame, self.model.boundary_faces
-        pairs = crossing_faces(frame.nodes_mm, faces)
-        # what the last step left overlapping, as overlapping_skin counts it (None: count again)
-        known = np.union1d(skin_inside_body(self.model, frame.nodes_mm), faces[pairs])
+        s, current = self.settings, frame
+        pairs = crossing_faces(frame.nodes_mm, self.model.boundary_faces)
+        known = overlapping_skin(self.model, frame.nodes_mm, pairs)  # what the last step left (None: count again)
         if 0 < known.size <= s.skin_uncross_first_nodes:
             current = self.uncrossed(frame, pairs)
             if current is not frame:
@@ -418,35 +418,35 @@ class Gate:
         ``before``'s."""
         if np.any(after.scaled_jacobians <= 0.0):
             return False
-        threshold, assessor = self.assessor.sj_threshold, self.assessor
-        poor = [
-            np.count_nonzero(f.scaled_jacobians < threshold) / max(self.model.n_elements, 1) for f in (after, before)
-        ]
-        volume = [abs(assessor.soft_volume_change(f.shapes)) for f in (after, before)]
-        poor_target, volume_target = self.targets_
-        return poor[0] <= max(poor_target, poor[1] + SHARE_BELOW_SLACK) and volume[0] <= max(
-            volume_target, volume[1] + SOFT_VOLUME_SLACK
-        )
+        return self._keeps_targets(self.poor_and_volume(after), self.poor_and_volume(before))
 
     def meets_targets(self, frame: Frame, finished: tuple[float, float] | None = None) -> bool:
         """Whether ``frame`` meets the targets the finishing pass is for: no element inverted,
-        no soft node inside bone (as the quality report counts them), and its share below the
-        assessor's threshold and its soft-tissue volume change within their targets
-        (:attr:`targets_`) or, if the finishing pass could not reach those, within
-        ``SHARE_BELOW_SLACK`` / ``SOFT_VOLUME_SLACK`` of what it reached (``finished``: (share,
-        magnitude of the volume change) of the last frame it finished). A motion's frame carried
-        from the one before (:mod:`.carry`) that does needs no finishing pass of its own."""
+        no soft node inside bone (:meth:`in_bone`), and its share below the assessor's threshold
+        and its soft-tissue volume change within their targets (:attr:`targets_`) or, if the
+        finishing pass could not reach those, within ``SHARE_BELOW_SLACK`` /
+        ``SOFT_VOLUME_SLACK`` of what it reached (``finished``: :meth:`poor_and_volume` of the
+        last frame it finished). A motion's frame carried from the one before (:mod:`.carry`)
+        that does needs no finishing pass of its own."""
         if np.any(frame.scaled_jacobians <= 0.0):
             return False
-        poor_target, volume_target = self.targets_
-        if finished is not None:
-            poor_target = max(poor_target, finished[0] + SHARE_BELOW_SLACK)
-            volume_target = max(volume_target, finished[1] + SOFT_VOLUME_SLACK)
+        return self._keeps_targets(self.poor_and_volume(frame), finished) and not self.in_bone(frame).size
+
+    def poor_and_volume(self, frame: Frame) -> tuple[float, float]:
+        """(share of elements below the assessor's threshold, magnitude of the soft-tissue
+        volume change) of ``frame``."""
         poor = np.count_nonzero(frame.scaled_jacobians < self.assessor.sj_threshold) / max(self.model.n_elements, 1)
-        if poor > poor_target or abs(self.assessor.soft_volume_change(frame.shapes)) > volume_target:
-            return False
-        rigid = frame.shapes.deviation <= RIGID_TOL_MM
-        return not self.assessor.bone_test.inside(frame.nodes_mm, frame.transforms, rigid).size
+        return float(poor), abs(self.assessor.soft_volume_change(frame.shapes))
+
+    def _keeps_targets(self, figures: tuple[float, float], reached: tuple[float, float] | None) -> bool:
+        """Whether ``figures`` (:meth:`poor_and_volume`) are within the targets
+        (:attr:`targets_`) or, with ``reached`` (the same figures of a frame to compare with),
+        within ``SHARE_BELOW_SLACK`` / ``SOFT_VOLUME_SLACK`` of those."""
+        poor_target, volume_target = self.targets_
+        if reached is not None:
+            poor_target = max(poor_target, reached[0] + SHARE_BELOW_SLACK)
+            volume_target = max(volume_target, reached[1] + SOFT_VOLUME_SLACK)
+        return figures[0] <= poor_target and figures[1] <= volume_target
 
     def _separated(self, frame: Frame, offenders: np.ndarray, hold: np.ndarray) -> Frame:
         """One relaxation of :meth:`separate_skin` around ``offenders`` (K,), ``hold`` (H,)
