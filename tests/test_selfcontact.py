@@ -14,7 +14,7 @@ from iavca.anatomy.parts import Parts
 from iavca.examples import figure9
 from iavca.mesh import kernels
 from iavca.mesh.model import FEModel
-from iavca.mesh.overlap import crossing_faces, crossing_skin_faces, skin_inside_body
+from iavca.mesh.overlap import Overlap, crossing_faces, crossing_skin_faces, skin_inside_body
 from iavca.mesh.quality import assess, scaled_jacobians
 from iavca.mesh.selfcontact import overlapping_skin, uncross_skin
 from iavca.plugins import create_deformer
@@ -156,7 +156,40 @@ def test_nothing_overlapping_is_left_as_it_is(folded_bar):
     transforms = figure9.bend(0.0)
     frame = Frame(rest, assessor.shapes(rest, transforms), transforms)
     result = gate.separate_skin(frame)
-    assert not result.kept and result.frame is frame
+    assert not result.kept and result.frame.nodes_mm is frame.nodes_mm
+    assert result.frame.overlap.inside.size == 0 and len(result.frame.overlap.pairs) == 0  # counted, for the record
+
+
+def test_the_overlap_counted_where_nodes_moved_is_the_whole_count(folded_bar):
+    """Overlap.after (only near the moved nodes) gives what Overlap.of gives over the whole body,
+    for moves that open the fold, deepen it and shift nodes far from it."""
+    gate, _, frame = folded_bar
+    model, rng = gate.model, np.random.default_rng(11)
+    before = Overlap.of(model, frame.nodes_mm)
+    assert before.inside.size > 50 and len(before.pairs) > 100
+    skin = model.boundary_nodes
+    for count, step_mm in ((40, 4.0), (200, 2.0), (5, 12.0), (len(skin), 1.0)):
+        after_mm = frame.nodes_mm.copy()
+        moved = rng.choice(skin, count, replace=False)
+        after_mm[moved] += rng.uniform(-step_mm, step_mm, (count, 3))
+        expected, got = Overlap.of(model, after_mm), before.after(model, frame.nodes_mm, after_mm)
+        np.testing.assert_array_equal(got.inside, expected.inside)
+        np.testing.assert_array_equal(got.pairs, expected.pairs)
+    assert before.after(model, frame.nodes_mm, frame.nodes_mm.copy()) is before  # nothing moved
+
+
+def test_the_bone_test_of_some_nodes_is_the_whole_test_restricted_to_them(folded_bar):
+    gate, assessor, _ = folded_bar
+    soft = np.flatnonzero(~gate.parts.segmentation.node_is_bone)
+    x, axis = gate.model.nodes_mm.copy(), np.array([0.0, -5.0, 0.0])  # at rest: the bars lie on y = -5
+    near = soft[np.all(np.abs(x[soft, 1:] - axis[1:]) < 25.0, axis=1) & (np.abs(x[soft, 0]) > 45.0)]
+    x[near[::2]] = axis + (x[near[::2]] - axis) * [1.0, 0.3, 0.3]  # half of those beside a bone pushed in
+    transforms = figure9.bend(0.0)
+    pushed = Frame(x, assessor.shapes(x, transforms), transforms)
+    everywhere = gate.in_bone(pushed)
+    assert everywhere.size > 10
+    subset = np.random.default_rng(3).choice(soft, soft.size // 3, replace=False)
+    np.testing.assert_array_equal(gate.in_bone(pushed, subset), np.intersect1d(everywhere, subset))
 
 
 def test_a_small_sitting_ends_with_no_skin_in_the_body_and_the_flag_leaves_it_out(tmp_path):

@@ -13,7 +13,10 @@ other (two sheets of skin passing through each other; none at rest).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
+from scipy.spatial import cKDTree
 
 from .model import FEModel
 
@@ -69,6 +72,108 @@ def crossing_faces(nodes_mm: np.ndarray, faces: np.ndarray) -> np.ndarray:
     big = extent > BIG_CELLS * cell_mm
     pairs = crossing_triangle_pairs(nodes, faces, low, cell_mm, shape, big)
     return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
+
+
+@dataclass(frozen=True, eq=False)
+class Overlap:
+    """How a posed body overlaps itself at one set of positions: ``inside`` (K,) ascending, the
+    skin nodes strictly inside one of its elements (:func:`skin_inside_body`), and ``pairs``
+    (P, 2) the crossing pairs of its skin triangles (:func:`crossing_skin_faces`).
+
+    :meth:`after` counts them again after some nodes moved, looking only where those nodes are
+    (a gate step moves a few hundred of the standard body's 167k nodes): the same result as
+    :meth:`of`, in a tenth of its time."""
+
+    inside: np.ndarray
+    pairs: np.ndarray
+
+    @classmethod
+    def of(cls, model: FEModel, nodes_mm: np.ndarray) -> Overlap:
+        """The overlap of ``model`` at ``nodes_mm`` (N, 3) mm, counted over the whole body."""
+        return cls(skin_inside_body(model, nodes_mm), crossing_skin_faces(model, nodes_mm))
+
+    def nodes(self, faces: np.ndarray) -> np.ndarray:
+        """(K,) ascending: the skin nodes inside the body or at a corner of a crossing pair of
+        ``faces`` (the model's boundary faces, (F, 3))."""
+        return np.union1d(self.inside, np.unique(faces[self.pairs]))
+
+    def after(self, model: FEModel, before_mm: np.ndarray, after_mm: np.ndarray) -> Overlap:
+        """The overlap at ``after_mm`` (N, 3), this being the one at ``before_mm``: only the
+        skin nodes within reach of a moved node are tested again (a node inside an element lies
+        within the element's longest edge of each corner, and an element that changed has a
+        moved corner), and only the skin triangles with a moved corner against those near them
+        (two crossing triangles lie within their two longest edges of each other's corners)."""
+        moved = np.flatnonzero(np.any(after_mm != before_mm, axis=1))
+        if not moved.size:
+            return self
+        before = np.ascontiguousarray(before_mm, dtype=np.float64)
+        after = np.ascontiguousarray(after_mm, dtype=np.float64)
+        changed = model.tets[np.unique(model.node_elements.of_many(moved))]
+        reach = max(_longest_edge(before, changed), _longest_edge(after, changed))
+        skin, faces = model.boundary_nodes, model.boundary_faces
+        span = _crossing_span(after, faces, moved)
+        distance_after = _distance(after[moved], after[skin], max(reach, span))
+        retest = skin[(_distance(before[moved], before[skin], reach) <= reach) | (distance_after <= reach)]
+        found = retest[points_strictly_inside(after[retest], after, model.tets)]
+        inside = np.union1d(np.setdiff1d(self.inside, retest, assume_unique=True), found)
+        close = np.zeros(len(after), bool)
+        close[skin[distance_after <= span]] = True
+        return Overlap(inside, _crossing_near(after, faces, self.pairs, moved, close))
+
+
+def crossing_faces_after(nodes_mm: np.ndarray, faces: np.ndarray, pairs: np.ndarray, moved: np.ndarray) -> np.ndarray:
+    """(K, 2) as :func:`crossing_faces` of ``faces`` (F, 3) at ``nodes_mm`` (N, 3), ``pairs``
+    being the crossing pairs before the nodes ``moved`` (M,) moved: the pairs without a moved
+    corner are kept, and the triangles with one are tested against those near them."""
+    x = np.ascontiguousarray(nodes_mm, dtype=np.float64)
+    span = _crossing_span(x, faces, moved)
+    corners = np.unique(faces)
+    close = np.zeros(len(x), bool)
+    close[corners[_distance(x[moved], x[corners], span) <= span]] = True
+    return _crossing_near(x, faces, pairs, moved, close)
+
+
+def _crossing_span(nodes_mm: np.ndarray, faces: np.ndarray, moved: np.ndarray) -> float:
+    """How far (mm) a triangle crossing one with a corner in ``moved`` can have its corners
+    from that corner: the two triangles' longest edges (they share a point)."""
+    is_moved = np.zeros(len(nodes_mm), bool)
+    is_moved[moved] = True
+    return _longest_edge(nodes_mm, faces[is_moved[faces].any(axis=1)]) + _longest_edge(nodes_mm, faces)
+
+
+def _crossing_near(
+    nodes_mm: np.ndarray, faces: np.ndarray, pairs: np.ndarray, moved: np.ndarray, close: np.ndarray
+) -> np.ndarray:
+    """The crossing pairs after ``moved`` moved: ``pairs`` without a moved corner, and those
+    found among the triangles with a corner ``close`` (N,) bool to one."""
+    is_moved = np.zeros(len(nodes_mm), bool)
+    is_moved[moved] = True
+    touched = is_moved[faces].any(axis=1)
+    if not touched.any():
+        return pairs
+    kept = pairs[~(touched[pairs[:, 0]] | touched[pairs[:, 1]])]
+    nearby = np.flatnonzero(close[faces].any(axis=1) | touched)
+    found = nearby[crossing_faces(nodes_mm, faces[nearby])]
+    found = found[touched[found[:, 0]] | touched[found[:, 1]]]
+    out = np.vstack([kept, found])
+    return out[np.lexsort((out[:, 1], out[:, 0]))]
+
+
+def _longest_edge(nodes_mm: np.ndarray, cells: np.ndarray) -> float:
+    """The longest edge (mm) of ``cells`` (C, 3 or 4) over ``nodes_mm``; 0 for none."""
+    if not len(cells):
+        return 0.0
+    p = nodes_mm[cells]
+    k = cells.shape[1]
+    d = np.concatenate([p[:, i] - p[:, j] for i in range(k) for j in range(i + 1, k)])
+    return float(np.sqrt(np.einsum("ij,ij->i", d, d).max()))
+
+
+def _distance(centres: np.ndarray, points: np.ndarray, radius_mm: float) -> np.ndarray:
+    """(P,) the distance (mm) from each of ``points`` (P, 3) to the nearest of ``centres``
+    (C, 3) where that is within ``radius_mm`` (slightly widened against rounding), else inf."""
+    distance, _ = cKDTree(centres).query(points, distance_upper_bound=radius_mm * (1 + 1e-9) + 1e-9)
+    return distance
 
 
 def points_strictly_inside(points: np.ndarray, nodes_mm: np.ndarray, tets: np.ndarray) -> np.ndarray:

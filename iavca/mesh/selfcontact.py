@@ -31,7 +31,7 @@ from scipy.spatial import cKDTree
 from .contact import Obstacles
 from .metrics import vertex_normals
 from .model import Adjacency, FEModel
-from .overlap import crossing_faces, points_strictly_inside, skin_inside_body
+from .overlap import crossing_faces, crossing_faces_after, points_strictly_inside, skin_inside_body
 from .relocate import DIRECTIONS, SJ_FLOOR, SJ_SHARE, star_shapes
 
 #: Two skin nodes face each other when their outward normals' cosine is below this: across a
@@ -204,6 +204,7 @@ def uncross_skin(
     for _ in range(rounds):
         if not len(pairs):
             break
+        start = x.copy()
         corners = np.unique(faces[pairs])
         corners = corners[movable[corners]]
         centres = x[faces].mean(axis=1)
@@ -244,8 +245,8 @@ def uncross_skin(
             x[v] = trials[best]
             moved.add(int(v))
             changed = True
-        pairs = crossing_faces(x, faces)
         if not changed:
             break
+        pairs = crossing_faces_after(x, faces, pairs, np.flatnonzero(np.any(x != start, axis=1)))
     log.info("crossing skin triangles: %d -> %d (%d nodes moved)", len(before), len(pairs), len(moved))
     return Uncrossed(x, len(before), len(pairs), len(moved))

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..mesh.overlap import Overlap
 from ..skeleton.transforms import SegmentTransforms
 from .pose_quality import PoseShapes
 from .volume import ZoneChange
@@ -16,11 +17,13 @@ from .volume import ZoneChange
 @dataclass(frozen=True, eq=False)
 class Frame:
     """One posed frame: node positions (N, 3) mm, their element shapes (scaled Jacobians and
-    rigid deviations, :class:`PoseShapes`) and the segment transforms it was posed with."""
+    rigid deviations, :class:`PoseShapes`) and the segment transforms it was posed with; its
+    self-overlap (:class:`~iavca.mesh.overlap.Overlap`) where a step has counted it."""
 
     nodes_mm: np.ndarray
     shapes: PoseShapes
     transforms: SegmentTransforms
+    overlap: Overlap | None = None
 
     @property
     def scaled_jacobians(self) -> np.ndarray:

@@ -29,7 +29,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 
 import numpy as np
@@ -39,10 +39,10 @@ from ..anatomy.parts import Parts
 from ..mesh.contact import MARGIN_EDGES, BoneSurface, Obstacles
 from ..mesh.metrics import needle_elements
 from ..mesh.model import FEModel
-from ..mesh.overlap import crossing_faces
+from ..mesh.overlap import Overlap
 from ..mesh.quality import scaled_jacobians
 from ..mesh.relocate import relocate_needles
-from ..mesh.selfcontact import SkinAndBones, SkinContact, overlapping_skin, uncross_skin
+from ..mesh.selfcontact import SkinAndBones, SkinContact, uncross_skin
 from ..mesh.smoothing import mean_edge_lengths
 from ..mesh.topology import present
 from .frame import Frame, Laps, StepResult
@@ -123,15 +123,21 @@ class Gate:
         changed = np.flatnonzero(np.any(after_mm != frame.nodes_mm, axis=1))
         return Frame(after_mm, self.assessor.moved(frame.shapes, after_mm, frame.transforms, changed), frame.transforms)
 
-    def in_bone(self, frame: Frame) -> np.ndarray:
+    def in_bone(self, frame: Frame, nodes: np.ndarray | None = None) -> np.ndarray:
         """(K,) the soft nodes of ``frame`` inside a bone, as the quality report counts them (a
-        node moving rigidly with its own segment is not tested against that segment's bone)."""
-        return self.assessor.bone_test.inside(frame.nodes_mm, frame.transforms, frame.shapes.deviation <= RIGID_TOL_MM)
+        node moving rigidly with its own segment is not tested against that segment's bone);
+        ``nodes``: only these are tested (default: all)."""
+        rigid = frame.shapes.deviation <= RIGID_TOL_MM
+        return self.assessor.bone_test.inside(frame.nodes_mm, frame.transforms, rigid, nodes)
 
     def pushed_into_bone(self, frame: Frame, after: Frame) -> np.ndarray:
-        """(K,) the soft nodes inside bone in ``after`` that were not in ``frame``: a skinned mesh
-        has no contact, and in a squat the belly's skin lies on the flexed thigh, near its femur."""
-        return np.setdiff1d(self.in_bone(after), self.in_bone(frame))
+        """(K,) the soft nodes inside bone in ``after`` that were not in ``frame`` (the same
+        pose; only the nodes that moved are tested): a skinned mesh has no contact, and in a
+        squat the belly's skin lies on the flexed thigh, near its femur."""
+        moved = np.flatnonzero(np.any(after.nodes_mm != frame.nodes_mm, axis=1))
+        if not moved.size:
+            return moved
+        return np.setdiff1d(self.in_bone(after, moved), self.in_bone(frame, moved))
 
     def obstacles(self, frame: Frame) -> Obstacles:
         """The bones posed in ``frame`` as obstacles for the soft tissue (:mod:`iavca.mesh.contact`):
@@ -325,26 +331,27 @@ class Gate:
 
     def separate_skin(self, frame: Frame) -> StepResult:
         """The skin kept out of the body (:mod:`iavca.mesh.selfcontact`). While skin nodes lie
-        inside the body or on skin triangles crossing others (:func:`overlapping_skin`), the
-        soft tissue within ``skin_contact_zone_mm`` of them relaxes as rigidly as possible with
+        inside the body or on skin triangles crossing others (:class:`~iavca.mesh.overlap.Overlap`),
+        the soft tissue within ``skin_contact_zone_mm`` of them relaxes as rigidly as possible with
         the skin as an obstacle for itself and what that inverts is repaired
         (:meth:`_separated`, through :meth:`holding_pushed`), kept if it leaves fewer such nodes
         and :meth:`_within_targets`; then the skin triangles still crossing are uncrossed node
         by node (:meth:`uncrossed`: a pinched crease the planes cannot part); up to
         ``skin_uncross_first_nodes`` overlapping nodes are uncrossed first. Up to
         ``skin_contact_rounds`` rounds; none when more than ``skin_contact_max_nodes`` skin nodes
-        overlap (logged; the record counts them). Not kept when nothing overlaps."""
-        s, current = self.settings, frame
-        pairs = crossing_faces(frame.nodes_mm, self.model.boundary_faces)
-        known = overlapping_skin(self.model, frame.nodes_mm, pairs)  # what the last step left (None: count again)
+        overlap (logged; the record counts them). The frame returned has its overlap counted
+        (:attr:`Frame.overlap`); it is not kept when nothing overlaps."""
+        s, faces = self.settings, self.model.boundary_faces
+        current = self.counted(frame)
+        known = current.overlap.nodes(faces)
         if 0 < known.size <= s.skin_uncross_first_nodes:
-            current = self.uncrossed(frame, pairs)
-            if current is not frame:
-                left = overlapping_skin(self.model, current.nodes_mm)
+            uncrossed = self.uncrossed(current)
+            if uncrossed is not current:
+                left = uncrossed.overlap.nodes(faces)
                 log.info("skin contact: %d skin nodes overlapping -> %d by the uncrossing", known.size, left.size)
-                known = left
+                current, known = uncrossed, left
         for _ in range(s.skin_contact_rounds):
-            offenders = overlapping_skin(self.model, current.nodes_mm) if known is None else known
+            offenders = known
             if not offenders.size:
                 break
             if offenders.size > s.skin_contact_max_nodes:
@@ -360,8 +367,9 @@ class Gate:
                 return self._separated(start, offenders, hold).nodes_mm, ()
 
             result = self.holding_pushed(separate, start, "the skin contact")
-            left = overlapping_skin(self.model, result.frame.nodes_mm)
-            kept = result.kept and left.size < offenders.size and self._within_targets(result.frame, start)
+            after = self.counted(result.frame, start)
+            left = after.overlap.nodes(faces)
+            kept = result.kept and left.size < offenders.size and self._within_targets(after, start)
             log.info(
                 "skin contact: %d skin nodes overlapping -> %d (%s)",
                 offenders.size,
@@ -371,19 +379,31 @@ class Gate:
             if not kept:
                 current = self.uncrossed(current)
                 break
-            current = self.uncrossed(result.frame)
-            known = left if current is result.frame else None  # the uncrossing moved nothing
-        return StepResult(current, current is not frame)
+            current = self.uncrossed(after)
+            known = current.overlap.nodes(faces)
+        return StepResult(current, current.nodes_mm is not frame.nodes_mm)
 
-    def uncrossed(self, frame: Frame, pairs: np.ndarray | None = None) -> Frame:
+    def counted(self, frame: Frame, before: Frame | None = None) -> Frame:
+        """``frame`` with its self-overlap (:attr:`Frame.overlap`): as it has it, else counted
+        where it differs from ``before`` (whose overlap is counted; the same pose), else over
+        the whole body."""
+        if frame.overlap is not None:
+            return frame
+        if before is not None and before.overlap is not None:
+            overlap = before.overlap.after(self.model, before.nodes_mm, frame.nodes_mm)
+        else:
+            overlap = Overlap.of(self.model, frame.nodes_mm)
+        return replace(frame, overlap=overlap)
+
+    def uncrossed(self, frame: Frame) -> Frame:
         """``frame`` with the skin triangles that cross each other uncrossed node by node
         (:func:`~iavca.mesh.selfcontact.uncross_skin`: soft nodes, each within its mean edge
         length, keeping the needle bounds; :meth:`holding_pushed`), or ``frame`` itself when
         none cross, more than ``skin_uncross_max_pairs`` do (logged; the record counts them) or
-        that is not kept. ``pairs`` (K, 2): the crossing pairs of ``frame`` if counted already."""
+        that is not kept; either with its overlap counted (:meth:`counted`)."""
         s = self.settings
-        if pairs is None:
-            pairs = crossing_faces(frame.nodes_mm, self.model.boundary_faces)
+        frame = self.counted(frame)
+        pairs = frame.overlap.pairs
         crossing = len(pairs)
         if not crossing or crossing > s.skin_uncross_max_pairs:
             if crossing:
@@ -409,7 +429,7 @@ class Gate:
             return done.nodes_mm, ()
 
         result = self.holding_pushed(uncross, frame, "the skin uncrossing")
-        return result.frame if result.kept else frame
+        return self.counted(result.frame, frame) if result.kept else frame
 
     def _within_targets(self, after: Frame, before: Frame) -> bool:
         """Whether ``after`` has no element inverted, its share below the assessor's threshold

@@ -209,6 +209,7 @@ class Repositioner:
         lifted = self.gate.lift_needles(frame).frame
         lap("needles")
         skin = self.model.boundary_nodes
+        lifted = self.gate.counted(lifted, frame)  # where the lift moved nodes, if the skin step counted
         if skin_contact and np.any(lifted.nodes_mm[skin] != frame.nodes_mm[skin]):
             lifted = self.gate.uncrossed(lifted)  # a needle's lift can make two skin triangles cross again
             lap("skin")
@@ -217,7 +218,7 @@ class Repositioner:
         if nodes is not deformed:  # how far the gate moved a skin node from where it was meant to be
             meant = deformed[skin] if bulge is None else deformed[skin] + bulge[skin]
             skin_moved = float(np.linalg.norm(nodes[skin] - meant, axis=1).max())
-        quality = self.assessor.assess(nodes, transforms, shapes=frame.shapes, overlap=True)
+        quality = self.assessor.assess(nodes, transforms, shapes=frame.shapes, overlap=frame.overlap)
         if quality.n_inverted:
             log.warning("%s: %d inverted elements remain after repair", name or "frame", quality.n_inverted)
         fidelity = None if self.bone_fits is None else measure(self.bone_fits, self.driver, driven, nodes)

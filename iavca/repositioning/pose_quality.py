@@ -24,6 +24,7 @@ from ..io.materials import step_us
 from ..mesh.locate import TetLocator, points_in_tets
 from ..mesh.metrics import altitudes
 from ..mesh.model import FEModel
+from ..mesh.overlap import Overlap
 from ..mesh.quality import (
     degenerate_elements,
     element_shapes,
@@ -67,10 +68,10 @@ class BoneInsideTest:
             self.spheres[s] = (centre, float(np.linalg.norm(corners - centre, axis=1).max()) + 1e-3)
         # soft nodes of each segment inside its own bone at rest: they stay so while they move with it
         rest_soft = rest.nodes_mm[self.soft]
-        self.members = {s: np.flatnonzero(self.soft_segment == s) for s in self.locators}
-        self.inside_at_rest = {
-            s: self.members[s][locator.contains(rest_soft[self.members[s]])] for s, locator in self.locators.items()
-        }
+        self.own_at_rest = np.zeros(self.soft.size, bool)  # per soft node: inside its own segment's bone at rest
+        for s, locator in self.locators.items():
+            members = np.flatnonzero(self.soft_segment == s)
+            self.own_at_rest[members[locator.contains(rest_soft[members])]] = True
 
     def count(self, deformed_mm: np.ndarray, transforms: SegmentTransforms, rigid: np.ndarray | None = None) -> int:
         """How many soft nodes of ``deformed_mm`` (N, 3) are strictly inside a bone element, the
@@ -78,7 +79,11 @@ class BoneInsideTest:
         return int(self.inside(deformed_mm, transforms, rigid).size)
 
     def inside(
-        self, deformed_mm: np.ndarray, transforms: SegmentTransforms, rigid: np.ndarray | None = None
+        self,
+        deformed_mm: np.ndarray,
+        transforms: SegmentTransforms,
+        rigid: np.ndarray | None = None,
+        nodes: np.ndarray | None = None,
     ) -> np.ndarray:
         """(K,) indices of the soft nodes of ``deformed_mm`` (N, 3) strictly inside a bone
         element, the bones posed by ``transforms``, in increasing order.
@@ -86,26 +91,34 @@ class BoneInsideTest:
         :param rigid: (N,) bool, nodes known to move exactly with their own segment's transform
             (:meth:`PoseAssessor.deviations` within ``RIGID_TOL_MM``): they keep their rest relation to that
             segment's bone and are not tested against it.
+        :param nodes: (K,) only these nodes are tested (default: every soft node).
         """
         from ..mesh.kernels import within_sphere
 
         ordered = transforms.reorder(self.segments)
-        points = np.ascontiguousarray(deformed_mm[self.soft], dtype=np.float64)
+        if nodes is None:
+            tested = np.arange(self.soft.size)  # positions in self.soft
+        else:
+            wanted = np.zeros(len(deformed_mm), bool)
+            wanted[nodes] = True
+            tested = np.flatnonzero(wanted[self.soft])
+        soft = self.soft[tested]
+        points = np.ascontiguousarray(deformed_mm[soft], dtype=np.float64)
+        segment = self.soft_segment[tested]
         inside = np.zeros(len(points), bool)
-        with_own = np.zeros(len(points), bool) if rigid is None else rigid[self.soft]
+        with_own = np.zeros(len(points), bool) if rigid is None else rigid[soft]
         for s, locator in self.locators.items():
             rotation, translation = ordered.rotations[s], ordered.translations_mm[s]
             centre, radius = self.spheres[s]
             near = within_sphere(points, rotation @ centre + translation, radius)
-            own = with_own[near] & (self.soft_segment[near] == s)
+            own = with_own[near] & (segment[near] == s)
             test = near[~own]
             back = (points[test] - translation) @ rotation  # R^T (p - t), as rows
             inside[test] |= locator.contains(back)
-            at_rest = self.inside_at_rest[s]  # nodes moving with s keep their rest status
-            inside[at_rest[with_own[at_rest]]] = True
+        inside |= with_own & self.own_at_rest[tested]  # nodes moving with their segment keep their rest status
         if len(self.mixed):
             inside |= points_in_tets(points, deformed_mm, self.mixed)
-        return self.soft[inside]
+        return soft[inside]
 
 
 @dataclass(frozen=True)
@@ -301,16 +314,16 @@ class PoseAssessor:
         transforms: SegmentTransforms,
         *,
         shapes: PoseShapes | None = None,
-        overlap: bool = False,
+        overlap: bool | Overlap = False,
     ) -> PoseQuality:
         """Compare the deformed node positions (N, 3) with the rest pose.
 
         :param shapes: their :meth:`shapes` (or :meth:`moved`), if known.
         :param overlap: also count the skin nodes inside the body and the skin triangles crossing
-            each other (:mod:`iavca.mesh.overlap`; ~0.4 s at standard resolution), else
-            ``skin_nodes_inside_body`` and ``skin_faces_crossing`` are None.
+            each other (:class:`iavca.mesh.overlap.Overlap`; ~0.2 s at standard resolution), or
+            take them from the :class:`~iavca.mesh.overlap.Overlap` given (counted already);
+            if False, ``skin_nodes_inside_body`` and ``skin_faces_crossing`` are None.
         """
-        from ..mesh.overlap import crossing_skin_faces, skin_inside_body
 
         bone = self.segmentation.node_is_bone
         shapes = self.shapes(deformed_mm, transforms) if shapes is None else shapes
@@ -330,8 +343,10 @@ class PoseAssessor:
         )
         degenerate = int(was_degenerate.sum() - was_degenerate[changed].sum() + degenerate_elements(sj[changed]).sum())
         sj_min, sj_p1 = low_percentiles(sj, [0.0, 1.0], self._low_sj) if sj.size else (np.nan, np.nan)
-        inside = skin_inside_body(self.rest, deformed_mm) if overlap else None
-        crossing = crossing_skin_faces(self.rest, deformed_mm) if overlap else None
+        if overlap is True:
+            overlap = Overlap.of(self.rest, deformed_mm)
+        inside = overlap.inside if overlap else None
+        crossing = overlap.pairs if overlap else None
         altitude = self._altitudes(deformed_mm, changed)
         return PoseQuality(
             n_inverted=inverted,
