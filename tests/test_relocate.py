@@ -163,10 +163,12 @@ def test_the_gate_lifts_a_needle_in_a_posed_frame(tmp_path):
             break
     frame = Frame(nodes, rep.assessor.moved(shapes, nodes, transforms, np.array([node])), transforms)
     assert altitudes(nodes, rep.model.tets[[e]])[0] < 0.06
+    below = rep.gate.needles(frame)
+    assert e in below and set(below) <= set(rep.gate.needles(frame, 1.1))  # the aim's are a superset
     lifted = rep.gate.lift_needles(frame)
     assert lifted.kept
     out = lifted.frame.nodes_mm
-    assert altitudes(out, rep.model.tets[[e]])[0] >= 0.3
+    assert altitudes(out, rep.model.tets[[e]])[0] >= 0.3 and e not in rep.gate.needles(lifted.frame)
     assert not np.any((signed_volumes(out, rep.model.tets) <= 0) & valid)
     bone = rep.parts.segmentation.node_is_bone
     assert np.array_equal(out[bone], nodes[bone])  # bones never move

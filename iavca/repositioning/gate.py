@@ -587,21 +587,25 @@ class Gate:
             )
             return lifted.nodes_mm, ()
 
-        changed, tets = frame.shapes.changed, self.model.tets
         # below the aim: what the relocation works on (a move keeps every other element above
         # the bounds, so nothing else needs looking at); run only if one is below the bounds
-        aimed = changed[
-            needle_elements(
-                frame.nodes_mm, tets[changed], aim * s.needle_altitude_mm, np.radians(aim * s.needle_dihedral_deg)
-            )
-        ]
-        if not needle_elements(
-            frame.nodes_mm, tets[aimed], s.needle_altitude_mm, np.radians(s.needle_dihedral_deg)
-        ).size:
+        aimed = self.needles(frame, aim)
+        if not self.needles(frame, within=aimed).size:
             return StepResult(frame, False)
         result = self.holding_pushed(lift, frame, "the needle relocation")
         log.info("needle relocation: %.2f s", time.perf_counter() - start)
         return result
+
+    def needles(self, frame: Frame, aim: float = 1.0, within: np.ndarray | None = None) -> np.ndarray:
+        """(K,) the elements of ``frame`` below ``aim`` times ``needle_altitude_mm`` or
+        ``needle_dihedral_deg``, among ``within`` (default: those the pose changed; the others
+        keep their rest shape, above the bounds)."""
+        s = self.settings
+        within = frame.shapes.changed if within is None else within
+        tets = self.model.tets[within]
+        return within[
+            needle_elements(frame.nodes_mm, tets, aim * s.needle_altitude_mm, np.radians(aim * s.needle_dihedral_deg))
+        ]
 
     def holding_pushed(self, step: HeldStep, frame: Frame, what: str) -> StepResult:
         """``step(hold)`` run on ``frame``, ``hold`` (K,) the nodes it must keep still: first

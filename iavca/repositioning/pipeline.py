@@ -81,7 +81,7 @@ class FrameResult:
     fidelity: Fidelity | None = None
     #: seconds per step of the frame: ``deform``, ``repair``, the finishing pass's ``relax``,
     #: ``optimize``, ``volume`` and ``smooth`` (when they ran), ``skin`` (the skin contact),
-    #: ``needles``, ``assess``
+    #: ``needles``, ``touch_up`` (a carried frame's needles optimized, :meth:`Repositioner.pose`), ``assess``
     step_seconds: Mapping[str, float] = field(default_factory=dict)
     #: how the frame was finished: ``"full"`` (the finishing pass), ``"carried"`` (a motion's
     #: frame that met the targets from the frame before's correction, :mod:`.carry`) or
@@ -157,7 +157,9 @@ class Repositioner:
         :param warm_start: the previous frame of a motion. With ``improve``, if it was finished
             its correction is laid onto this frame (:mod:`.carry`): if that meets the finishing
             pass's targets (:meth:`Gate.meets_targets`, after a repair where it leaves elements
-            inverted) the frame needs no finishing pass (``finishing="carried"``). Else its
+            inverted) the frame needs no finishing pass (``finishing="carried"``); where the
+            needle lift then leaves elements below its bounds, the carried frame is optimized and
+            smoothed (:meth:`Gate.touch_up`) and its skin contact and lift run again. Else its
             repair offsets are tried as the starting point of this frame's repair (kept only if
             they leave fewer elements to untangle), which makes a smooth motion's repairs short.
         :param improve: end with the finishing pass (:meth:`iavca.repositioning.gate.Gate.finish`,
@@ -203,17 +205,19 @@ class Repositioner:
                 lap.seconds.update(finished.step_seconds)
                 lap.restart()
                 finishing = "full"
-        if skin_contact:
-            frame = self.gate.separate_skin(frame).frame
-            lap("skin")
-        lifted = self.gate.lift_needles(frame).frame
-        lap("needles")
+        ended = self._contact_and_needles(frame, skin_contact, lap)
+        if carried is not None and self.gate.needles(ended).size:
+            # the correction does not follow a joint flexing on (the running's swing knee): a
+            # cluster of squeezed elements the lift cannot open; optimized, they open
+            touched = self.gate.touch_up(carried)
+            lap("touch_up")
+            if self.gate.meets_targets(touched, warm_start.correction.finished):
+                retried = self._contact_and_needles(touched, skin_contact, lap)
+                if self.gate.needles(retried).size < self.gate.needles(ended).size:
+                    log.info("%s: needles left by the carried correction: optimized and smoothed", name or "frame")
+                    ended = retried
+        frame = ended
         skin = self.model.boundary_nodes
-        lifted = self.gate.counted(lifted, frame)  # where the lift moved nodes, if the skin step counted
-        if skin_contact and np.any(lifted.nodes_mm[skin] != frame.nodes_mm[skin]):
-            lifted = self.gate.uncrossed(lifted)  # a needle's lift can make two skin triangles cross again
-            lap("skin")
-        frame = lifted
         nodes = frame.nodes_mm
         if nodes is not deformed:  # how far the gate moved a skin node from where it was meant to be
             meant = deformed[skin] if bulge is None else deformed[skin] + bulge[skin]
@@ -244,6 +248,22 @@ class Repositioner:
             finishing,
             correction,
         )
+
+    def _contact_and_needles(self, frame: Frame, skin_contact: bool, lap: Laps) -> Frame:
+        """``frame`` after the skin contact (if ``skin_contact``: :meth:`Gate.separate_skin`) and
+        the needle lift (:meth:`Gate.lift_needles`; the skin uncrossed again where the lift moved
+        skin nodes), with its overlap counted (:meth:`Gate.counted`)."""
+        if skin_contact:
+            frame = self.gate.separate_skin(frame).frame
+            lap("skin")
+        lifted = self.gate.lift_needles(frame).frame
+        lap("needles")
+        skin = self.model.boundary_nodes
+        lifted = self.gate.counted(lifted, frame)  # where the lift moved nodes, if the skin step counted
+        if skin_contact and np.any(lifted.nodes_mm[skin] != frame.nodes_mm[skin]):
+            lifted = self.gate.uncrossed(lifted)  # a needle's lift can make two skin triangles cross again
+            lap("skin")
+        return lifted
 
     @cached_property
     def leading_(self) -> np.ndarray:
