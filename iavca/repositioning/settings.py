@@ -103,8 +103,10 @@ class GateSettings:
     #: overlapping, left 13 after 1 or 3 alternations, 35 after 5, 41 after 10 (the relaxation
     #: of the free skin itself makes new overlaps), 2.5 s against 4.7 s
     skin_contact_alternations: int = 1
-    #: the two sides of a fold are kept this many mean edge lengths apart (~0.4 mm at standard)
-    skin_contact_gap_edges: float = 0.1
+    #: the two sides of a fold are kept this many mean edge lengths apart (~0.8 mm at standard):
+    #: with 0.1 the later steps' small moves crossed them again (the standard running's 36
+    #: frames: one frame left a pair crossing, 35 of 36 against 36 of 36, and 6 % slower)
+    skin_contact_gap_edges: float = 0.2
     #: a frame with more skin nodes overlapping than the relaxation holds contacts
     #: (``relaxation.MAX_CONTACTS``) is not relaxed for them (a deep squat's 5,455: the relaxation
     #: left 4,459 and pushed 637 soft nodes into bone in 85 s), and one with more skin triangle
