@@ -139,20 +139,21 @@ class Gate:
             return moved
         return np.setdiff1d(self.in_bone(after, moved), self.in_bone(frame, moved))
 
-    def obstacles(self, frame: Frame) -> Obstacles:
+    def obstacles(self, frame: Frame, free: np.ndarray | None = None) -> Obstacles:
         """The bones posed in ``frame`` as obstacles for the soft tissue (:mod:`iavca.mesh.contact`):
         the nodes to keep out are the soft nodes, except those inside a bone in ``frame`` that
         move rigidly with a segment (the quality report does not count them either), so the
         relaxation's contacts also take out those skinning or the repair left inside a bone
         (female_small's standard squat: 133 after skinning, 3 after the repair, 0 after the
         relaxation; with only newly inside nodes kept out, one stayed to the end). Margins
-        ``contact.MARGIN_EDGES`` of each node's mean edge length."""
+        ``contact.MARGIN_EDGES`` of each node's mean edge length. ``free`` (K,): the nodes the
+        relaxation moves, the only ones its inside test looks at (default: all)."""
         test = self.assessor.bone_test
-        counted = self.in_bone(frame)
-        already = np.setdiff1d(test.inside(frame.nodes_mm, frame.transforms), counted, assume_unique=True)
+        counted = self.in_bone(frame, free)
+        already = np.setdiff1d(test.inside(frame.nodes_mm, frame.transforms, None, free), counted, assume_unique=True)
 
         def inside(positions: np.ndarray) -> np.ndarray:
-            return np.setdiff1d(test.inside(positions, frame.transforms), already, assume_unique=True)
+            return np.setdiff1d(test.inside(positions, frame.transforms, None, free), already, assume_unique=True)
 
         return self.bone_surface_.posed(frame.nodes_mm, MARGIN_EDGES * self.edges_mm_, inside)
 
@@ -491,7 +492,7 @@ class Gate:
             model.tets[wide[model.tets].any(axis=1)],
             s.skin_contact_gap_edges * self.edges_mm_,
         )
-        bones = self.obstacles(frame)
+        bones = self.obstacles(frame, np.flatnonzero(free))
         both = SkinAndBones(contact, bones, model.on_boundary)
         relaxed = self.moved(
             frame, InteriorRelaxer.fit(model, free).relax(x, s.skin_contact_alternations, obstacles=both)
