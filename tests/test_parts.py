@@ -54,13 +54,15 @@ def test_the_figure_7_parts(parts):
             "UpperLeg",
             "LowerLeg",
             "Foot",
+            "Toes",
             "Shoulder",
             "Elbow",
             "Wrist",
             "Knee",
             "Ankle",
+            "Mtp",
         ):
-            assert f"{p}_{side}" in names
+            assert f"{p}_{side}" in names  # the report's Figure 7 parts, and the toes and their joint
     assert {
         "Intervertebral_disc",
         "Mandible",
@@ -75,7 +77,7 @@ def test_the_figure_7_parts(parts):
         "Abdomen",
         "Hip",
     } <= names
-    assert len(names) == 52
+    assert len(names) == 56  # Figure 7's 52, the toes and the mtp joints' regions
     counts = parts.counts()
     assert all(c > 0 for c in counts.values())
     assert sum(counts.values()) == len(parts.element_part)
@@ -105,7 +107,7 @@ def test_invariants(small, parts):
     assert _components(model.tets[parts.element_part == ribs], model.n_nodes) == 2  # left and right, one body (thorax)
     assert len(np.unique(seg.node_segment[np.unique(model.tets[parts.element_part == ribs])])) == 1
     regions = {r.name: r for r in seg.regions}
-    joints = {f"{j}_{s}" for j in ("Hip", "Knee", "Ankle", "Shoulder", "Elbow", "Wrist") for s in "LR"}
+    joints = {f"{j}_{s}" for j in ("Hip", "Knee", "Ankle", "Mtp", "Shoulder", "Elbow", "Wrist") for s in "LR"}
     levels = {f"spine_{lv}" for lv in ("L5_S1", "L4_L5", "L3_L4", "L2_L3", "L1_L2", "T12_L1", "C7_T1", "C0_C1")}
     assert set(regions) == joints | levels
     assert (regions["spine_T12_L1"].parent, regions["spine_T12_L1"].child) == ("lumbar1", "thorax")
@@ -198,7 +200,7 @@ def test_foreign_mesh_renumbered_without_correspondence(small, parts, tmp_path):
     saved = json.loads(report.read_text())
     assert saved["joint_centres_from"] == "bone geometry" and len(saved["joint_centre_node_ids"]) == 24
     deck = read_model(out)
-    assert len(deck.label_names) == 52
+    assert len(deck.label_names) == 56
     got = np.array([deck.label_names[int(p)] for p in deck.labels])
     want = np.array(parts.names)[parts.element_part][elem_perm]
     assert np.mean(got == want) > 0.97
@@ -222,3 +224,33 @@ def test_embedded_avatars_carry_the_standard_parts(small, parts, avatar_cache):
     assert again.names == carried.names
     knee = {r.name: r for r in carried.segmentation.regions}["Knee_L"]
     assert not np.allclose(knee.origin_mm, {r.name: r for r in parts.segmentation.regions}["Knee_L"].origin_mm)
+
+
+def test_the_toes_follow_the_models_mtp_angle(tmp_path):
+    """Standing with the right toes dorsiflexed 45 deg (``mtp_angle_r``) against 0: the right
+    Toes part outside its Mtp band moves as the toes segment turns, the right foot outside its
+    bands and the whole left foot stay where they were."""
+    from iavca.avatars.make import make
+    from iavca.repositioning.pipeline import pose_frames, prepare
+
+    rep = prepare(make(preset="female_small", resolution="small"), tmp_path)
+    parts, seg = rep.parts, rep.parts.segmentation
+    _, (standing,) = pose_frames(rep.skeleton, "standing")
+    flat, bent = dict(standing.values), dict(standing.values, mtp_angle_r=np.radians(45.0))
+    poses = [rep.driver.drive(values).transforms for values in (flat, bent)]
+    x0, x1 = (rep.deformer.deform(t) for t in poses)
+
+    def nodes_of(part: str) -> np.ndarray:
+        k = parts.names.index(part)
+        return np.setdiff1d(np.unique(rep.model.tets[parts.element_part == k]), np.flatnonzero(seg.node_region >= 0))
+
+    toes, foot, left = nodes_of("Toes_R"), nodes_of("Foot_R"), nodes_of("Toes_L")
+    assert toes.size and foot.size and left.size
+    i = poses[1].names.index("toes_r")
+    turn = poses[1].rotations[i] @ poses[0].rotations[i].T  # the toes' turn between the poses
+    assert np.isclose(np.degrees(np.arccos((np.trace(turn) - 1) / 2)), 45.0, atol=1e-6)
+    moved = x1[toes] - x1[toes].mean(axis=0)
+    np.testing.assert_allclose(moved, (x0[toes] - x0[toes].mean(axis=0)) @ turn.T, atol=1e-6)  # rigidly, as the toes
+    assert np.linalg.norm(x1[toes] - x0[toes], axis=1).max() > 10.0
+    np.testing.assert_allclose(x1[foot], x0[foot], atol=1e-9)
+    np.testing.assert_allclose(x1[left], x0[left], atol=1e-9)
