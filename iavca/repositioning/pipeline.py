@@ -167,7 +167,7 @@ class Repositioner:
             elements optimized, its volume restored, then smoothed.
         :param restore_volume: with ``improve``, restore the volume (else only smooth).
         :param skin_contact: keep the skin out of the body where it overlaps itself
-            (:meth:`iavca.repositioning.gate.Gate.separate_skin`, 3-6 s at standard where a
+            (:meth:`iavca.repositioning.gate.Gate.separate_skin`, 1-5 s at standard where a
             walking or running frame's armpits overlap).
 
         Every frame counts its skin nodes inside the body and its crossing skin triangles
