@@ -16,7 +16,7 @@ from iavca.mesh import kernels
 from iavca.mesh.model import FEModel
 from iavca.mesh.overlap import Overlap, crossing_faces, crossing_skin_faces, skin_inside_body
 from iavca.mesh.quality import assess, scaled_jacobians
-from iavca.mesh.selfcontact import overlapping_skin, uncross_skin
+from iavca.mesh.selfcontact import uncross_skin
 from iavca.plugins import create_deformer
 from iavca.repositioning.frame import Frame
 from iavca.repositioning.gate import Gate
@@ -142,7 +142,7 @@ def test_the_skin_contact_parts_the_fold_and_keeps_every_other_target(folded_bar
     assert result.kept
     q = assessor.assess(result.frame.nodes_mm, frame.transforms, shapes=result.frame.shapes, overlap=True)
     assert (q.skin_nodes_inside_body, q.skin_faces_crossing) == (0, 0)
-    assert overlapping_skin(gate.model, result.frame.nodes_mm).size == 0
+    assert Overlap.of(gate.model, result.frame.nodes_mm).nodes(gate.model.boundary_faces).size == 0
     before = assessor.assess(frame.nodes_mm, frame.transforms, shapes=frame.shapes)
     assert q.n_inverted == 0 and q.soft_nodes_inside_bone == 0
     assert q.share_sj_below_threshold <= before.share_sj_below_threshold + 0.001

@@ -30,8 +30,8 @@ from scipy.spatial import cKDTree
 
 from .contact import Obstacles
 from .metrics import vertex_normals
-from .model import Adjacency, FEModel
-from .overlap import crossing_faces, crossing_faces_after, points_strictly_inside, skin_inside_body
+from .model import Adjacency
+from .overlap import crossing_faces, crossing_faces_after, points_strictly_inside
 from .relocate import DIRECTIONS, SJ_FLOOR, SJ_SHARE, star_shapes
 
 #: Two skin nodes face each other when their outward normals' cosine is below this: across a
@@ -54,17 +54,6 @@ def crossing_corners(nodes_mm: np.ndarray, faces: np.ndarray) -> np.ndarray:
     cross with no node inside the other's tissue (a thin wedge of a fold), every corner of the
     crossing triangles needs to go to its own side."""
     return np.unique(faces[crossing_faces(nodes_mm, faces)])
-
-
-def overlapping_skin(model: FEModel, nodes_mm: np.ndarray, pairs: np.ndarray | None = None) -> np.ndarray:
-    """(K,) sorted: the skin nodes of ``model`` at ``nodes_mm`` (N, 3) strictly inside one of
-    its elements (:func:`iavca.mesh.overlap.skin_inside_body`) or at a corner of a skin
-    triangle crossing another (:func:`crossing_corners`; ``pairs`` (P, 2): the crossing pairs
-    of ``model.boundary_faces`` there if the caller has counted them)."""
-    x = np.ascontiguousarray(nodes_mm, dtype=np.float64)
-    faces = model.boundary_faces
-    corners = crossing_corners(x, faces) if pairs is None else np.unique(faces[pairs])
-    return np.union1d(skin_inside_body(model, x), corners)
 
 
 @dataclass(frozen=True, eq=False)

@@ -206,14 +206,15 @@ class Repositioner:
                 lap.restart()
                 finishing = "full"
         ended = self._contact_and_needles(frame, skin_contact, lap)
-        if carried is not None and self.gate.needles(ended).size:
+        left = self.gate.needles(ended) if carried is not None else np.zeros(0, np.int64)
+        if left.size:
             # the correction does not follow a joint flexing on (the running's swing knee): a
             # cluster of squeezed elements the lift cannot open; optimized, they open
             touched = self.gate.touch_up(carried)
             lap("touch_up")
             if self.gate.meets_targets(touched, warm_start.correction.finished):
                 retried = self._contact_and_needles(touched, skin_contact, lap)
-                if self.gate.needles(retried).size < self.gate.needles(ended).size:
+                if self.gate.needles(retried).size < left.size:
                     log.info("%s: needles left by the carried correction: optimized and smoothed", name or "frame")
                     ended = retried
         frame = ended

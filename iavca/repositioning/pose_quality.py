@@ -324,7 +324,6 @@ class PoseAssessor:
             take them from the :class:`~iavca.mesh.overlap.Overlap` given (counted already);
             if False, ``skin_nodes_inside_body`` and ``skin_faces_crossing`` are None.
         """
-
         bone = self.segmentation.node_is_bone
         shapes = self.shapes(deformed_mm, transforms) if shapes is None else shapes
         deviation, changed, vol, sj = shapes.deviation, shapes.changed, shapes.volumes_mm3, shapes.scaled_jacobians
