@@ -4,6 +4,7 @@ node by node (uncross_skin)."""
 
 from __future__ import annotations
 
+from pathlib import Path
 from types import MappingProxyType
 
 import numpy as np
@@ -100,6 +101,34 @@ def test_uncrossing_moves_the_corners_of_a_shallow_overlap_apart_without_inverti
     assert len(crossing_skin_faces(model, done.nodes_mm)) == 0 and skin_inside_body(model, done.nodes_mm).size == 0
     assert np.linalg.norm(done.nodes_mm - moved, axis=1).max() <= 5.0 + 1e-9
     assert scaled_jacobians(done.nodes_mm, model.tets).min() > 0.0
+
+
+def test_a_crease_pinched_to_a_z_is_parted_by_two_corners_at_once(monkeypatch):
+    """The running's armpit at standard (male_average, the motion's first frame after the
+    contact relaxation; cut out within 30 mm, data/pinched_crease.npz): two skin triangles one
+    or two triangles apart cross in a crease pinched to a Z. No corner moved alone parts them;
+    two moved at once do, keeping every element's shape and the needle bounds."""
+    from iavca.mesh import selfcontact
+    from iavca.mesh.metrics import needle_elements
+
+    data = np.load(Path(__file__).parent / "data" / "pinched_crease.npz")
+    nodes, faces = data["nodes_mm"], data["skin_faces"].astype(np.int64)
+    model = FEModel.from_arrays(nodes, data["tets"])
+    assert len(crossing_faces(nodes, faces)) == 1
+    args = (nodes, faces, model.tets, model.node_elements, data["movable"], data["max_move_mm"])
+    bounds = {"min_altitude_mm": 0.3, "min_dihedral_deg": 2.0}
+    monkeypatch.setattr(selfcontact, "UNCROSS_PAIR_MAX", 0)  # one corner at a time only
+    alone = uncross_skin(*args, **bounds)
+    assert (alone.crossing_after, alone.moved_nodes) == (1, 0)
+    monkeypatch.undo()
+    done = uncross_skin(*args, **bounds)
+    assert (done.crossing_before, done.crossing_after, done.moved_nodes) == (1, 0, 2)
+    assert len(crossing_faces(done.nodes_mm, faces)) == 0
+    moved = np.linalg.norm(done.nodes_mm - nodes, axis=1)
+    assert np.count_nonzero(moved) == 2 and np.all(moved <= data["max_move_mm"] + 1e-9)
+    assert scaled_jacobians(done.nodes_mm, model.tets).min() > 0.0
+    before = set(needle_elements(nodes, model.tets, 0.3, np.radians(2.0)).tolist())
+    assert set(needle_elements(done.nodes_mm, model.tets, 0.3, np.radians(2.0)).tolist()) <= before
 
 
 @pytest.fixture(scope="module")

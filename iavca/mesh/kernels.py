@@ -963,3 +963,23 @@ def count_crossings(nodes: np.ndarray, these: np.ndarray, others: np.ndarray) ->
             if not apart and not _share_a_node(f, g) and _triangles_cross(nodes, f, g):
                 count += 1
     return count
+
+
+@numba.njit(cache=True, nogil=True)
+def count_crossings_moved(
+    nodes: np.ndarray, these: np.ndarray, others: np.ndarray, moved: np.ndarray, trials: np.ndarray, tried: np.ndarray
+) -> np.ndarray:  # pragma: no cover - compiled
+    """(T,) :func:`count_crossings` of ``these`` against ``others`` with the nodes ``moved``
+    (K,) at ``trials[t]`` (T, K, 3), for the trials ``tried`` (T,) bool (-1 for the others).
+    ``nodes`` is changed while counting and restored before returning."""
+    keep = nodes[moved].copy()
+    counts = np.full(trials.shape[0], -1, np.int64)
+    for t in range(trials.shape[0]):
+        if not tried[t]:
+            continue
+        for k in range(moved.shape[0]):
+            nodes[moved[k]] = trials[t, k]
+        counts[t] = count_crossings(nodes, these, others)
+    for k in range(moved.shape[0]):
+        nodes[moved[k]] = keep[k]
+    return counts

@@ -24,6 +24,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 from functools import cached_property
+from itertools import combinations
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -43,6 +44,12 @@ NEIGHBOURS = 32
 UNHELD_MM = -1e12
 #: :func:`uncross_skin`'s trial steps, in units of the node's longest skin edge, and its passes.
 UNCROSS_STEPS = (0.4, 0.2, 0.1, 0.05)
+#: The steps of two corners moved at once where no corner alone parts a pinched pair (each
+#: node's 56 trials against the other's: 3,136 a pair of corners).
+UNCROSS_PAIR_STEPS = (0.4, 0.2)
+#: Two corners are moved at once only where this many pairs or fewer are left (a pinched crease
+#: is one or two; dozens are a fold the contact relaxation parts, and would cost ~0.5 s each).
+UNCROSS_PAIR_MAX = 4
 UNCROSS_ROUNDS = 6
 
 log = logging.getLogger(__name__)
@@ -178,64 +185,117 @@ def uncross_skin(
     (``tets`` (M, 4), ``node_elements`` their adjacency) has the best worst shape, among the trials allowed by
     the needle relocation's rules (:mod:`iavca.mesh.relocate`: no element inverts, none that
     met ``min_altitude_mm`` / ``min_dihedral_deg`` falls below them, no scaled Jacobian below
-    0.8 of the smaller of its own and 0.05); ``rounds`` passes. ``pairs`` (K, 2): the crossing
+    0.8 of the smaller of its own and 0.05); ``rounds`` passes. A pass that moves no corner
+    tries two corners of each pair at once (``UNCROSS_PAIR_STEPS``, every combination of their
+    trials): in a crease pinched to a Z within one or two triangles (the running's armpit) no
+    corner alone parts it, two do. ``pairs`` (K, 2): the crossing
     pairs of ``nodes_mm`` if the caller has counted them (:func:`~iavca.mesh.overlap.crossing_faces`)."""
-    from .kernels import count_crossings
     from .kernels import node_elements as face_map
 
     x = np.array(nodes_mm, dtype=np.float64)
-    origin = x.copy()
     faces = np.ascontiguousarray(faces, dtype=np.int64)
     indptr, indices = face_map(faces, len(x))
-    a0, d0 = float(min_altitude_mm), float(np.radians(min_dihedral_deg))
+    moves = _CornerMoves(
+        x.copy(),
+        faces,
+        indptr,
+        indices,
+        tets,
+        node_elements,
+        np.asarray(max_move_mm, float),
+        float(min_altitude_mm),
+        float(np.radians(min_dihedral_deg)),
+    )
     before = pairs = crossing_faces(x, faces) if pairs is None else pairs
     moved: set[int] = set()
     for _ in range(rounds):
         if not len(pairs):
             break
         start = x.copy()
-        corners = np.unique(faces[pairs])
-        corners = corners[movable[corners]]
         centres = x[faces].mean(axis=1)
         tree = cKDTree(centres)
         normals = vertex_normals(x, faces)
-        changed = False
-        for v in corners:
-            own = faces[indices[indptr[v] : indptr[v + 1]]]
-            edge = float(np.linalg.norm(x[own] - x[v], axis=2).max())
-            near = faces[tree.query_ball_point(x[v], 2.0 * edge + float(max_move_mm[v]))]
-            now = count_crossings(x, own, near)
-            if not now:
-                continue
-            dirs = np.vstack([normals[v], -normals[v], DIRECTIONS])
-            trials = (x[v] + edge * np.asarray(UNCROSS_STEPS)[:, None, None] * dirs[None]).reshape(-1, 3)
-            trials = trials[np.linalg.norm(trials - origin[v], axis=1) <= max_move_mm[v]]
-            if not len(trials):
-                continue
-            star = tets[node_elements.of(v)]
-            q0, sj0 = star_shapes(x, star, a0, d0)
-            local = np.unique(star)
-            pos = np.repeat(x[local][None], len(trials), axis=0)
-            pos[:, np.searchsorted(local, v)] = trials
-            q, sj = star_shapes(pos, np.searchsorted(local, star), a0, d0)
-            allowed = np.all(q[:, q0 >= 1.0] >= 1.0, axis=1) & np.all(sj > 0, axis=1)
-            allowed &= np.all(sj >= SJ_SHARE * np.minimum(sj0, SJ_FLOOR), axis=1)
-            keep = x[v].copy()
-            counts = np.full(len(trials), now)
-            for t in np.flatnonzero(allowed):
-                x[v] = trials[t]
-                counts[t] = count_crossings(x, own, near)
-            x[v] = keep
-            fewer = np.flatnonzero(allowed & (counts < now))
-            if not fewer.size:
-                continue
-            step = np.round(np.linalg.norm(trials[fewer] - x[v], axis=1), 9)
-            best = fewer[np.lexsort((-q[fewer].min(axis=1), step, counts[fewer]))[0]]
-            x[v] = trials[best]
-            moved.add(int(v))
-            changed = True
-        if not changed:
+        corners = np.unique(faces[pairs])
+        for v in corners[movable[corners]]:
+            if moves.apply(x, np.array([v]), tree, normals, UNCROSS_STEPS):
+                moved.add(int(v))
+        if np.array_equal(x, start):  # pinched: no corner alone parts its pair; two at once
+            for pair in pairs if len(pairs) <= UNCROSS_PAIR_MAX else ():
+                corners = np.unique(faces[pair])
+                corners = corners[movable[corners]]
+                for v, w in combinations(corners, 2):
+                    if moves.apply(x, np.array([v, w]), tree, normals, UNCROSS_PAIR_STEPS):
+                        moved.update((int(v), int(w)))
+                        break
+        if np.array_equal(x, start):
             break
         pairs = crossing_faces_after(x, faces, pairs, np.flatnonzero(np.any(x != start, axis=1)))
     log.info("crossing skin triangles: %d -> %d (%d nodes moved)", len(before), len(pairs), len(moved))
     return Uncrossed(x, len(before), len(pairs), len(moved))
+
+
+@dataclass(frozen=True, eq=False)
+class _CornerMoves:
+    """The trial moves of :func:`uncross_skin`: ``origin`` (N, 3) where the nodes started,
+    ``faces`` (F, 3) the skin triangles with their node-to-triangle map (``indptr``,
+    ``indices``), ``tets`` (M, 4) and ``node_elements`` their adjacency, ``max_move_mm`` (N,)
+    how far each node may go from ``origin``, ``a0`` mm / ``d0`` rad the needle bounds."""
+
+    origin: np.ndarray
+    faces: np.ndarray
+    indptr: np.ndarray
+    indices: np.ndarray
+    tets: np.ndarray
+    node_elements: Adjacency
+    max_move_mm: np.ndarray
+    a0: float
+    d0: float
+
+    def apply(self, x: np.ndarray, nodes: np.ndarray, tree: cKDTree, normals: np.ndarray, steps) -> bool:
+        """Move ``nodes`` (K,) of ``x`` (N, 3, changed in place) together to the trial whose
+        triangles cross the fewest of those near them, if fewer than now: each node along
+        its normal (``normals`` (N, 3)), against it or one of ``DIRECTIONS`` at ``steps`` of
+        its longest skin edge, every combination of the nodes' trials; at an equal count the
+        shortest move, then the best worst shape of their elements; among the trials the
+        needle relocation's rules allow (the function's docstring). ``tree``: a k-d tree of
+        the triangles' centres at ``x``. Whether the nodes moved."""
+        from .kernels import count_crossings, count_crossings_moved
+
+        f, ix, ip = self.faces, self.indices, self.indptr
+        own = f[np.unique(np.concatenate([ix[ip[v] : ip[v + 1]] for v in nodes]))]
+        edges = np.array([np.linalg.norm(x[f[ix[ip[v] : ip[v + 1]]]] - x[v], axis=2).max() for v in nodes])
+        reach = 2.0 * edges.max() + float(self.max_move_mm[nodes].max())
+        near = f[np.unique(np.concatenate(tree.query_ball_point(x[nodes], reach)).astype(np.int64))]
+        # only triangles whose boxes meet the box the moved triangles can reach can cross them
+        corners = x[own].reshape(-1, 3)
+        step = max(steps) * edges.max()
+        lo, hi = corners.min(axis=0) - step, corners.max(axis=0) + step
+        near = near[np.all((x[near].max(axis=1) >= lo) & (x[near].min(axis=1) <= hi), axis=1)]
+        now = count_crossings(x, own, near)
+        if not now:
+            return False
+        per_node = []
+        for v, edge in zip(nodes, edges, strict=True):
+            dirs = np.vstack([normals[v], -normals[v], DIRECTIONS])
+            trials = (x[v] + edge * np.asarray(steps)[:, None, None] * dirs[None]).reshape(-1, 3)
+            per_node.append(trials[np.linalg.norm(trials - self.origin[v], axis=1) <= self.max_move_mm[v]])
+        if not all(len(t) for t in per_node):
+            return False
+        grids = np.meshgrid(*[np.arange(len(t)) for t in per_node], indexing="ij")
+        trials = np.stack([t[g.ravel()] for t, g in zip(per_node, grids, strict=True)], axis=1)  # (T, K, 3)
+        star = self.tets[np.unique(np.concatenate([self.node_elements.of(v) for v in nodes]))]
+        q0, sj0 = star_shapes(x, star, self.a0, self.d0)
+        local = np.unique(star)
+        pos = np.repeat(x[local][None], len(trials), axis=0)
+        pos[:, np.searchsorted(local, nodes)] = trials
+        q, sj = star_shapes(pos, np.searchsorted(local, star), self.a0, self.d0)
+        allowed = np.all(q[:, q0 >= 1.0] >= 1.0, axis=1) & np.all(sj > 0, axis=1)
+        allowed &= np.all(sj >= SJ_SHARE * np.minimum(sj0, SJ_FLOOR), axis=1)
+        counts = count_crossings_moved(x, own, near, nodes, trials, allowed)
+        fewer = np.flatnonzero(allowed & (counts < now))
+        if not fewer.size:
+            return False
+        step = np.round(np.linalg.norm(trials[fewer] - x[nodes], axis=2).sum(axis=1), 9)
+        best = fewer[np.lexsort((-q[fewer].min(axis=1), step, counts[fewer]))[0]]
+        x[nodes] = trials[best]
+        return True
