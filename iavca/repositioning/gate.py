@@ -508,7 +508,7 @@ class Gate:
                 self.edges_mm_,
                 self.interfaces_,
                 hold=np.flatnonzero(still),
-                settings=s,
+                settings=replace(s, improve_sweeps=s.skin_contact_sweeps),
             ),
         )
 
