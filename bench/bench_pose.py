@@ -63,7 +63,7 @@ def main() -> None:
         avatar = iavca.avatars.make(preset=preset, resolution=args.resolution)
         with tempfile.TemporaryDirectory() as tmp:
             start = time.perf_counter()
-            rep = prepare(avatar, tmp, finishing=True)
+            rep = prepare(avatar, tmp, finishing="relaxation")  # every pose times only its own work
             print(f"| {preset} | (prepare) | {time.perf_counter() - start:.1f} |" + " |" * (len(header) - 3))
             for pose in args.poses:
                 values = pose_frames(rep.skeleton, pose)[1][0].values

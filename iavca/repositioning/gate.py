@@ -640,11 +640,17 @@ class Gate:
         return out
 
     # -- what depends on the avatar only, built at first use ----------------------------------
-    def with_finishing(self) -> Gate:
-        """This gate with what its finishing pass needs of the avatar built now (the interior
-        relaxer's factor, the volume zones, the bone surface, the interfaces, the aims) rather
-        than in the first pose that finishes; returns itself."""
-        _ = (self.interior_relaxer_, self.volume_restorer_, self.bone_surface_, self.interfaces_, self.optimize_target_)
+    def with_finishing(self, relaxation: bool = False) -> Gate:
+        """This gate with what every finishing pass needs of the avatar built now (the volume
+        zones, the bone surface, the interfaces, the aims) rather than in the first pose that
+        finishes, and with ``relaxation`` the interior relaxer's factor too (~5 s at standard;
+        else the first pose that relaxes builds it: only poses whose skinning leaves more than
+        ``relax_above_new_poor`` of the elements newly poor relax, the sittings and squats, not
+        a standing, walking or running pose nor a motion's frame carried from the one before);
+        returns itself."""
+        _ = (self.volume_restorer_, self.bone_surface_, self.interfaces_, self.optimize_target_)
+        if relaxation:
+            _ = self.interior_relaxer_
         return self
 
     @cached_property

@@ -29,7 +29,7 @@ from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
@@ -427,7 +427,7 @@ def prepare(
     body_map: str | Path | None = None,
     joints_mm: dict | None = None,
     settings: GateSettings | None = None,
-    finishing: bool = False,
+    finishing: bool | Literal["relaxation"] = False,
 ) -> Repositioner:
     """Fit everything to ``model``; the scaled skeleton is written into ``workdir``.
 
@@ -439,8 +439,10 @@ def prepare(
         shipped map that explains all of its bodies).
     :param settings: the quality gate's bounds (default :class:`GateSettings`).
     :param finishing: build what the finishing pass needs of the avatar now
-        (:meth:`Gate.with_finishing`; ~10 s at standard), for poses that will finish, so that
+        (:meth:`Gate.with_finishing`; ~4 s at standard), for poses that will finish, so that
         their times hold only their own work; else the first pose that finishes builds it.
+        ``"relaxation"``: the interior relaxer's factor too (~5 s more), which only the poses
+        that relax need (else the first of them builds it).
     :raises BodyMapError: a user's model no shipped map explains (naming the bodies), or a map
         that does not fit it.
     """
@@ -509,7 +511,7 @@ def prepare(
     )
     if finishing:
         start = time.perf_counter()
-        rep.gate.with_finishing()
+        rep.gate.with_finishing(relaxation=finishing == "relaxation")
         log.info("the finishing pass fitted to the avatar in %.1f s", time.perf_counter() - start)
     return rep.driven_by(user, body_map) if user is not None and not given else rep
 
