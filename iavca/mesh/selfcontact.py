@@ -251,7 +251,9 @@ class _CornerMoves:
     a0: float
     d0: float
 
-    def apply(self, x: np.ndarray, nodes: np.ndarray, tree: cKDTree, normals: np.ndarray, steps) -> bool:
+    def apply(
+        self, x: np.ndarray, nodes: np.ndarray, tree: cKDTree, normals: np.ndarray, steps: tuple[float, ...]
+    ) -> bool:
         """Move ``nodes`` (K,) of ``x`` (N, 3, changed in place) together to the trial whose
         triangles cross the fewest of those near them, if fewer than now: each node along
         its normal (``normals`` (N, 3)), against it or one of ``DIRECTIONS`` at ``steps`` of

@@ -107,8 +107,8 @@ class GateSettings:
     #: with 0.1 the later steps' small moves crossed them again (the standard running's 36
     #: frames: one frame left a pair crossing, 35 of 36 against 36 of 36, and 6 % slower)
     skin_contact_gap_edges: float = 0.2
-    #: the smoothing pass over each relaxation's zone: sweeps (the finishing pass's 30 cost
-    #: ~0.3 s a relaxation at standard)
+    #: the smoothing pass over each relaxation's zone: sweeps (profiled on the standard
+    #: running's frames: 0.23 s a relaxation with 10, 0.27 s with the finishing pass's 30)
     skin_contact_sweeps: int = 10
     #: a frame with more skin nodes overlapping than the relaxation holds contacts
     #: (``relaxation.MAX_CONTACTS``) is not relaxed for them (a deep squat's 5,455: the relaxation
