@@ -7,7 +7,11 @@ needle lift).
 
     .venv/bin/python bench/bench_motion.py [--preset male_average] [--resolution standard]
         [--motions walking running arm_raise deep_squat] [--frames N] [--modes default fast]
-        [--workers N]
+        [--workers N] [--repeat N]
+
+A frame's seconds vary by ~30 % between runs on a 2-core machine: ``--repeat N`` runs each
+motion and mode N times (a row each) and ends with the spread of the medians and end-to-end
+times.
 """
 
 from __future__ import annotations
@@ -91,27 +95,47 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=None, help="resample each motion to this many frames")
     ap.add_argument("--modes", nargs="+", default=["default", "fast"], choices=["default", "fast"])
     ap.add_argument("--workers", type=int, default=1, help="worker processes (default 1, as iavca repose)")
+    ap.add_argument(
+        "--repeat", type=int, default=1, help="run each motion and mode this many times (a row each): seconds vary"
+    )
     args = ap.parse_args()
+    if args.repeat < 1:
+        ap.error(f"--repeat must be at least 1, got {args.repeat}")
     bounds = quality_targets()
     head = ["motion", "mode", "frames", "s/frame median", "max", "end to end s", "full/carried/none"]
     head += [h for _, h, _, _ in FIGURES] + ["frames meeting every target"]
     print(f"{args.preset} ({args.resolution}), {args.workers} worker process(es)")
     print("| " + " | ".join(head) + " |")
     print("|" + " --- |" * len(head))
+    spread = {}
     for motion in args.motions:
         for mode in args.modes:
-            got = run(args.preset, args.resolution, motion, args.frames, mode == "fast", args.workers)
-            records = got["records"]
-            seconds = [r["seconds"] for r in records]
-            how = [sum(r["finishing"] == h for r in records) for h in ("full", "carried", "none")]
-            cells = [motion, mode, str(len(records)), f"{statistics.median(seconds):.2f}", f"{max(seconds):.2f}"]
-            cells += [f"{got['total_s']:.1f}", "/".join(map(str, how))]
-            for field, _, worst, form in FIGURES:
-                values = [r[field] for r in records]
-                value = max(values, key=abs) if worst is None else worst(values)
-                cells.append(form.format(value))
-            cells.append(f"{sum(met(r, bounds) for r in records)} of {len(records)}")
-            print("| " + " | ".join(cells) + " |", flush=True)
+            for _ in range(args.repeat):
+                got = run(args.preset, args.resolution, motion, args.frames, mode == "fast", args.workers)
+                spread.setdefault((motion, mode), []).append(_row(got, motion, mode, bounds))
+    if args.repeat > 1:
+        for (motion, mode), runs in spread.items():
+            medians, totals = [m for m, _ in runs], [t for _, t in runs]
+            print(
+                f"{motion} {mode}: s/frame median {min(medians):.2f}-{max(medians):.2f}, "
+                f"end to end {min(totals):.1f}-{max(totals):.1f} s over {len(runs)} runs"
+            )
+
+
+def _row(got: dict, motion: str, mode: str, bounds) -> tuple[float, float]:
+    """Print one run's table row; (its median seconds a frame, its end-to-end seconds)."""
+    records = got["records"]
+    seconds = [r["seconds"] for r in records]
+    how = [sum(r["finishing"] == h for r in records) for h in ("full", "carried", "none")]
+    cells = [motion, mode, str(len(records)), f"{statistics.median(seconds):.2f}", f"{max(seconds):.2f}"]
+    cells += [f"{got['total_s']:.1f}", "/".join(map(str, how))]
+    for field, _, worst, form in FIGURES:
+        values = [r[field] for r in records]
+        value = max(values, key=abs) if worst is None else worst(values)
+        cells.append(form.format(value))
+    cells.append(f"{sum(met(r, bounds) for r in records)} of {len(records)}")
+    print("| " + " | ".join(cells) + " |", flush=True)
+    return statistics.median(seconds), got["total_s"]
 
 
 if __name__ == "__main__":
