@@ -372,3 +372,19 @@ def test_a_finishing_step_that_pushes_a_node_into_bone_is_kept_with_it_put_back_
     monkeypatch.setattr(Gate, "moved", put_back_inverts)
     after = rep.gate.holding_pushed(step, frame, "a step").frame.nodes_mm
     assert len(calls) == 2 and victim in calls[1] and np.array_equal(after[victim], nodes[victim])
+
+
+def test_the_relaxers_factor_is_built_by_the_first_pose_that_relaxes(tmp_path):
+    """``prepare(finishing=True)`` builds what every finishing pass needs, not the interior
+    relaxer's factor: a standing pose does not relax (too few elements newly poor) and leaves
+    it unbuilt; ``finishing="relaxation"`` builds it too."""
+    from iavca.avatars.make import make
+    from iavca.repositioning.pipeline import pose_frames, prepare
+
+    model = make(preset="female_small", resolution="small")
+    rep = prepare(model, tmp_path / "finishing", finishing=True)
+    built = vars(rep.gate)
+    assert "volume_restorer_" in built and "bone_surface_" in built and "interior_relaxer_" not in built
+    standing = rep.pose(pose_frames(rep.skeleton, "standing")[1][0].values, "standing", improve=True)
+    assert "relax" in standing.step_seconds and "interior_relaxer_" not in vars(rep.gate)
+    assert "interior_relaxer_" in vars(prepare(model, tmp_path / "relaxation", finishing="relaxation").gate)
