@@ -70,13 +70,21 @@ def star_shapes(nodes: np.ndarray, tets: np.ndarray, a0: float, d0: float) -> tu
     return q.reshape(p.shape[1:-1]), sj.reshape(p.shape[1:-1])
 
 
+def allowed_trials(q: np.ndarray, sj: np.ndarray, q0: np.ndarray, sj0: np.ndarray, keep: float = 1.0) -> np.ndarray:
+    """(T,) bool: the trials (rows of ``q``, ``sj`` (T, E), :func:`star_shapes` of a star
+    moved) that keep every element that met the aim now (``q0`` (E,) >= 1) at ``q >= keep``,
+    invert none and keep every scaled Jacobian at least :data:`SJ_SHARE` of the smaller of
+    its own now (``sj0`` (E,)) and :data:`SJ_FLOOR`: the rules of every node move here and in
+    :func:`iavca.mesh.selfcontact.uncross_skin`."""
+    allowed = np.all(q[:, q0 >= 1.0] >= keep, axis=1)
+    return allowed & np.all(sj >= SJ_SHARE * np.minimum(sj0, SJ_FLOOR), axis=1) & np.all(sj > 0, axis=1)
+
+
 def _best(q: np.ndarray, sj: np.ndarray, q0: np.ndarray, sj0: np.ndarray, keep: float) -> int | None:
     """The best trial (rows of ``q``, ``sj`` (T, E)) better than the current star (``q0``,
-    ``sj0`` (E,)) by the module's order, among those that keep every element that met the aim
-    at ``q >= keep`` and every scaled Jacobian at least :data:`SJ_SHARE` of the smaller of its
-    own and :data:`SJ_FLOOR`; None if there is none."""
-    allowed = np.all(q[:, q0 >= 1.0] >= keep, axis=1)
-    allowed &= np.all(sj >= SJ_SHARE * np.minimum(sj0, SJ_FLOOR), axis=1) & np.all(sj > 0, axis=1)
+    ``sj0`` (E,)) by the module's order, among those :func:`allowed_trials` allows; None if
+    there is none."""
+    allowed = allowed_trials(q, sj, q0, sj0, keep)
     worst, count, mean = q.min(axis=1), -(q < 1.0).sum(axis=1), q.mean(axis=1)
     w0, c0, m0 = q0.min(), -(q0 < 1.0).sum(), q0.mean()
     tol = 1e-12

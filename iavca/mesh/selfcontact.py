@@ -33,7 +33,7 @@ from .contact import Obstacles
 from .metrics import vertex_normals
 from .model import Adjacency
 from .overlap import crossing_faces, crossing_faces_after, points_strictly_inside
-from .relocate import DIRECTIONS, SJ_FLOOR, SJ_SHARE, star_shapes
+from .relocate import DIRECTIONS, allowed_trials, star_shapes
 
 #: Two skin nodes face each other when their outward normals' cosine is below this: across a
 #: fold the sides face each other (cosine ~ -1); neighbours on one side do not (~ +1).
@@ -270,8 +270,8 @@ class _CornerMoves:
         near = f[np.unique(np.concatenate(tree.query_ball_point(x[nodes], reach)).astype(np.int64))]
         # only triangles whose boxes meet the box the moved triangles can reach can cross them
         corners = x[own].reshape(-1, 3)
-        step = max(steps) * edges.max()
-        lo, hi = corners.min(axis=0) - step, corners.max(axis=0) + step
+        farthest = max(steps) * edges.max()
+        lo, hi = corners.min(axis=0) - farthest, corners.max(axis=0) + farthest
         near = near[np.all((x[near].max(axis=1) >= lo) & (x[near].min(axis=1) <= hi), axis=1)]
         now = count_crossings(x, own, near)
         if not now:
@@ -291,8 +291,7 @@ class _CornerMoves:
         pos = np.repeat(x[local][None], len(trials), axis=0)
         pos[:, np.searchsorted(local, nodes)] = trials
         q, sj = star_shapes(pos, np.searchsorted(local, star), self.a0, self.d0)
-        allowed = np.all(q[:, q0 >= 1.0] >= 1.0, axis=1) & np.all(sj > 0, axis=1)
-        allowed &= np.all(sj >= SJ_SHARE * np.minimum(sj0, SJ_FLOOR), axis=1)
+        allowed = allowed_trials(q, sj, q0, sj0)
         counts = count_crossings_moved(x, own, near, nodes, trials, allowed)
         fewer = np.flatnonzero(allowed & (counts < now))
         if not fewer.size:
