@@ -228,16 +228,19 @@ def test_mesher_region_labels_undo_the_depth_split_and_the_labelled_regions():
 
 
 def test_a_resolutions_labelled_regions_are_no_smoothing_surface(model):
-    """At small the spinal cord is labelled after meshing (no meshed surface): the smoothing of
-    a small avatar lets nodes cross its jagged boundary, as it does the mediastinum's."""
+    """At small the spinal cord and the mandible are labelled after meshing (no meshed surface):
+    the smoothing of a small avatar lets nodes cross their jagged boundaries, as it does the
+    mediastinum's."""
     from iavca.avatars.store import standard_for
 
     small = load("small")
     avatar = small.model()
-    cord = {name: label for label, name in avatar.label_names.items()}["Spinal_cord"]
-    assert small.labels_only == ("Spinal_cord",) and np.any(avatar.labels == cord)
+    ids = {name: label for label, name in avatar.label_names.items()}
+    cord, mandible = ids["Spinal_cord"], ids["Mandible"]
+    assert small.labels_only == ("Spinal_cord", "Mandible")
+    assert np.any(avatar.labels == cord) and np.any(avatar.labels == mandible)
     assert standard_for(avatar) is not None and standard_for(avatar).resolution == "small"
-    assert not np.any(smoothing_materials(avatar) == cord)
+    assert not np.any(np.isin(smoothing_materials(avatar), [cord, mandible]))
     assert tissues.mesher_regions(np.array([cord, 3]), ("Spinal_cord",)).tolist() == [3, 3]
     assert standard_for(model) is None and np.array_equal(smoothing_materials(model), model.labels)  # a foreign model
 
@@ -277,7 +280,7 @@ def test_a_resolution_naming_an_unknown_labelled_tissue_is_refused():
     from iavca.avatars.resolutions import resolution, resolutions
     from iavca.errors import InputError
 
-    assert resolution("small").labels_only == ("Spinal_cord",)
+    assert resolution("small").labels_only == ("Spinal_cord", "Mandible")
     table = {
         "coarse": {
             **{k: v for k, v in vars(resolution("small")).items() if k != "name"},
