@@ -6,7 +6,7 @@ import numpy as np
 from conftest import inside_exhaustively, interior_free, make_model
 from scipy.spatial import cKDTree
 
-from iavca.mesh.contact import BoneSurface, Obstacles
+from iavca.mesh.contact import BoneSurface, Obstacles, Planes
 from iavca.mesh.quality import scaled_jacobians
 from iavca.mesh.smoothing import interface_nodes
 from iavca.mesh.untangling import untangle_region
@@ -107,13 +107,32 @@ def test_the_repair_untangles_without_crossing_an_obstacle(knot):
     assert np.array_equal(result.nodes_mm[fixed], posed.nodes_mm[fixed])
 
 
+def test_the_repair_keeps_a_node_on_the_outer_side_of_a_fixed_plane(knot):
+    """A fixed plane for the knot's node (the skin of a parted fold keeps its contact planes so)
+    holds it as the bone's plane does: x >= 26.5, past at least half of what the free untangling
+    would cross; a plane naming a fixed node changes nothing."""
+    rest, posed, centre = knot
+    fixed = interface_nodes(posed)
+    bound, edges = np.full(posed.n_nodes, 12.0), np.full(posed.n_nodes, 10.0)
+    plane = Planes(np.array([centre]), np.array([[1.0, 0.0, 0.0]]), np.array([26.5]))
+    result = untangle_region(posed, rest.nodes_mm, fixed, bound, planes=plane, edges_mm=edges)
+    assert result.inverted_after == 0 and scaled_jacobians(result.nodes_mm, posed.tets).min() > 0
+    assert result.nodes_mm[centre, 0] >= 26.5 - 0.25
+    pinned = np.flatnonzero(fixed)[:1]
+    on_fixed = Planes(pinned, np.array([[1.0, 0.0, 0.0]]), np.array([1e3]))
+    np.testing.assert_array_equal(
+        untangle_region(posed, rest.nodes_mm, fixed, bound, planes=on_fixed, edges_mm=edges).nodes_mm,
+        untangle_region(posed, rest.nodes_mm, fixed, bound).nodes_mm,
+    )
+
+
 def test_the_repairs_penalty_gradient_matches_finite_differences(knot):
     from iavca.mesh.untangling import _ContactPenalty
 
     rest, posed, centre = knot
     wall = plane_obstacle(0, 26.0, posed.n_nodes, margin_mm=0.5)
     free = np.array([centre])
-    penalty = _ContactPenalty(wall, posed.nodes_mm, free, np.full(posed.n_nodes, 10.0))
+    penalty = _ContactPenalty(wall, None, posed.nodes_mm, free, np.full(posed.n_nodes, 10.0))
     x = np.array([[25.0, 9.0, 23.0]])  # 1.5 mm past the plane
     grad = np.zeros_like(x)
     value = penalty.add_to(x, grad)

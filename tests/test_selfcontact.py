@@ -257,3 +257,27 @@ def test_a_motions_frames_get_the_skin_contact_unless_fast(tmp_path):
     assert plain.quality.skin_nodes_inside_body + plain.quality.skin_faces_crossing > 0
     assert (parted.quality.skin_nodes_inside_body, parted.quality.skin_faces_crossing) == (0, 0)
     assert parted.quality.n_inverted == 0 and parted.quality.soft_nodes_inside_bone == 0
+
+
+def test_a_small_squats_fold_is_parted_with_its_volume_given_back(tmp_path):
+    """female_small (small) squatting: the zone's relaxation parts the fold of belly and thighs
+    but squeezes the parted tissue past a round's bounds; the fold's volume restoration and
+    optimization (``skin_contact_fold_rounds``, :meth:`Gate.restore_fold`) give the volume back
+    with the fold's skin kept apart: no skin node inside the body and no skin triangles
+    crossing, every other target as the pose had it. Without them (0 rounds) the round is
+    dropped and over a hundred skin nodes stay inside."""
+    from iavca.avatars.make import make
+    from iavca.repositioning.pipeline import pose_frames, prepare
+    from iavca.repositioning.settings import GateSettings
+
+    avatar = make(preset="female_small", resolution="small")
+    plain = prepare(avatar, tmp_path / "plain", settings=GateSettings(skin_contact_fold_rounds=0))
+    rep = prepare(avatar, tmp_path / "folds")
+    values = pose_frames(rep.skeleton, "squatting")[1][0].values
+    left = plain.pose(values, "squatting", improve=True).quality
+    q = rep.pose(values, "squatting", improve=True).quality
+    assert left.skin_nodes_inside_body > 100 and left.skin_faces_crossing > 100
+    assert (q.skin_nodes_inside_body, q.skin_faces_crossing) == (0, 0)
+    assert q.n_inverted == 0 and q.soft_nodes_inside_bone == 0 and abs(q.soft_volume_change) <= 0.03
+    assert q.share_sj_below_threshold <= left.share_sj_below_threshold + 0.001
+    assert q.min_altitude_mm >= 0.3 and q.min_dihedral_deg >= 2.0

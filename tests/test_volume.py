@@ -18,7 +18,7 @@ def squatting(tmp_path_factory):
 
     rep = prepare(make(preset="male_average", resolution="small"), tmp_path_factory.mktemp("squat"))
     _, frames = pose_frames(rep.skeleton, "squatting")
-    repaired = rep.pose(frames[0].values, "squatting")
+    repaired = rep.pose(frames[0].values, "squatting", skin_contact=False)
     sj = volumes_and_scaled_jacobians(repaired.nodes_mm, rep.model.tets, np.arange(len(rep.model.tets)))[1]
     return rep, repaired.nodes_mm, sj
 

@@ -51,6 +51,18 @@ class ContactObstacles(Protocol):
 
 
 @dataclass(frozen=True, eq=False)
+class Planes:
+    """Fixed half-spaces for some nodes: node ``which[k]`` must keep ``normals[k] . x >=
+    offsets[k]`` (``which`` (K,), ``normals`` (K, 3) unit, ``offsets`` (K,) mm). The skin of a
+    parted fold keeps its contact planes so (:meth:`iavca.mesh.selfcontact.SkinContact.planes`)
+    while the optimizer moves it (:func:`iavca.mesh.untangling.untangle_region`)."""
+
+    which: np.ndarray
+    normals: np.ndarray
+    offsets: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
 class BoneSurface:
     """The surface of a mesh's bones: ``faces`` (B, 3) node indices of the bone elements'
     outer triangles (outward normals), ``nodes`` (V,) the sorted nodes on them."""

@@ -24,6 +24,8 @@ With the posed bones as obstacles (:mod:`iavca.mesh.contact`), each free node wi
 the bone's tangent plane nearest to it (where it starts, if it starts on the inner side) by a
 penalty added to the objective, ``CONTACT_WEIGHT * sum_i max(0, (d_i - n_i . x_i) / l_i)^2``
 (``l_i`` its mean edge length): the repair untangles without pushing tissue into a bone.
+Fixed planes (:class:`~iavca.mesh.contact.Planes`, the skin of a parted fold) join the same
+penalty for the free nodes they name.
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import minimize
 
-from .contact import Obstacles
+from .contact import Obstacles, Planes
 from .model import FEModel
 from .quality import scaled_jacobians
 from .topology import present
@@ -140,14 +142,36 @@ class _Energy:
 
 class _ContactPenalty:
     """The obstacles' penalty of :func:`untangle_region` (see the module docstring) for the
-    free nodes ``free`` (F,) at ``nodes_mm`` (N, 3): the planes are those where the nodes start."""
+    free nodes ``free`` (F,) at ``nodes_mm`` (N, 3): the bones' planes are those where the nodes
+    start, and ``planes`` (fixed) add theirs for the free nodes among theirs."""
 
-    def __init__(self, obstacles: Obstacles, nodes_mm: np.ndarray, free: np.ndarray, edges_mm: np.ndarray):
+    def __init__(
+        self,
+        obstacles: Obstacles | None,
+        planes: Planes | None,
+        nodes_mm: np.ndarray,
+        free: np.ndarray,
+        edges_mm: np.ndarray,
+    ):
         edges = edges_mm[free]
-        distances, nearest = obstacles.nearest(nodes_mm, free)
-        self.near = np.flatnonzero(distances < CONTACT_NEAR_EDGES * edges)
-        self.normals, offsets = obstacles.planes(nodes_mm, free[self.near], nearest[self.near])
-        self.offsets = np.minimum(offsets, np.einsum("ij,ij->i", self.normals, nodes_mm[free[self.near]]))
+        near, normals, offsets = [np.zeros(0, np.int64)], [np.zeros((0, 3))], [np.zeros(0)]
+        if obstacles is not None:
+            distances, nearest = obstacles.nearest(nodes_mm, free)
+            close = np.flatnonzero(distances < CONTACT_NEAR_EDGES * edges)
+            n, d = obstacles.planes(nodes_mm, free[close], nearest[close])
+            near.append(close), normals.append(n), offsets.append(d)
+        if planes is not None:
+            row = np.full(len(nodes_mm), -1, np.int64)
+            row[free] = np.arange(free.size)
+            named = row[planes.which] >= 0
+            near.append(row[planes.which[named]])
+            normals.append(planes.normals[named]), offsets.append(planes.offsets[named])
+        self.near = np.concatenate(near)
+        self.normals = np.vstack(normals)
+        # a node that starts on the inner side is held where it starts
+        self.offsets = np.minimum(
+            np.concatenate(offsets), np.einsum("ij,ij->i", self.normals, nodes_mm[free[self.near]])
+        )
         self.edges = edges[self.near]
 
     def add_to(self, x: np.ndarray, grad: np.ndarray) -> float:
@@ -177,6 +201,7 @@ def untangle_region(
     edges_mm: np.ndarray | None = None,
     delta: float | None = None,
     memory: int = MEMORY,
+    planes: Planes | None = None,
 ) -> UntangleResult:
     """Untangle the elements of ``model`` (its nodes: the deformed positions) whose scaled
     Jacobian is below ``threshold``, moving the free nodes around them.
@@ -197,6 +222,8 @@ def untangle_region(
     :param sj: (M,) the scaled Jacobians of ``model`` if already known.
     :param obstacles: the posed bones to keep the free nodes out of (see the module
         docstring), with ``edges_mm`` (N,) the nodes' mean edge lengths.
+    :param planes: fixed planes some free nodes must stay on the outer side of (with
+        ``edges_mm``), as the bones' are kept.
     :param delta: the first stage's ``delta``, instead of Escobar et al.'s choice (which is
         ``EPSILON`` for a region with nothing inverted). A small one makes the objective a
         barrier against inverting an element: with ``delta`` 1e-3 an inverted, nearly flat
@@ -223,7 +250,11 @@ def untangle_region(
     half = 1.0 / np.sqrt(3.0)  # a box inside the ball of the bound
     bounds = list(zip(np.minimum(centre - half, 0.0), np.maximum(centre + half, 0.0)))
 
-    penalty = _ContactPenalty(obstacles, nodes, free, edges_mm) if obstacles is not None else None
+    penalty = (
+        _ContactPenalty(obstacles, planes, nodes, free, edges_mm)
+        if obstacles is not None or planes is not None
+        else None
+    )
 
     def scaled(y: np.ndarray) -> tuple[float, np.ndarray]:
         x = start + scale * y

@@ -36,7 +36,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..anatomy.parts import Parts
-from ..mesh.contact import MARGIN_EDGES, BoneSurface, Obstacles
+from ..mesh.contact import MARGIN_EDGES, BoneSurface, Obstacles, Planes
 from ..mesh.metrics import needle_elements
 from ..mesh.model import FEModel
 from ..mesh.overlap import Overlap
@@ -330,7 +330,7 @@ class Gate:
             )
         return out
 
-    def separate_skin(self, frame: Frame) -> StepResult:
+    def separate_skin(self, frame: Frame, restore_volume: bool = True) -> StepResult:
         """The skin kept out of the body (:mod:`iavca.mesh.selfcontact`). While skin nodes lie
         inside the body or on skin triangles crossing others (:class:`~iavca.mesh.overlap.Overlap`),
         the soft tissue within ``skin_contact_zone_mm`` of them relaxes as rigidly as possible with
@@ -341,7 +341,8 @@ class Gate:
         ``skin_uncross_first_nodes`` overlapping nodes are uncrossed first. Up to
         ``skin_contact_rounds`` rounds; none when more than ``skin_contact_max_nodes`` skin nodes
         overlap (logged; the record counts them). The frame returned has its overlap counted
-        (:attr:`Frame.overlap`); it is not kept when nothing overlaps."""
+        (:attr:`Frame.overlap`); it is not kept when nothing overlaps. ``restore_volume``: a
+        parted fold may have its volume restored (:meth:`restore_fold`)."""
         s, faces = self.settings, self.model.boundary_faces
         current = self.counted(frame)
         known = current.overlap.nodes(faces)
@@ -365,7 +366,7 @@ class Gate:
             start = current
 
             def separate(hold: np.ndarray) -> tuple[np.ndarray, tuple]:
-                return self._separated(start, offenders, hold).nodes_mm, ()
+                return self._separated(start, offenders, hold, restore_volume).nodes_mm, ()
 
             result = self.holding_pushed(separate, start, "the skin contact")
             after = self.counted(result.frame, start)
@@ -469,11 +470,12 @@ class Gate:
             volume_target = max(volume_target, reached[1] + SOFT_VOLUME_SLACK)
         return figures[0] <= poor_target and figures[1] <= volume_target
 
-    def _separated(self, frame: Frame, offenders: np.ndarray, hold: np.ndarray) -> Frame:
+    def _separated(self, frame: Frame, offenders: np.ndarray, hold: np.ndarray, restore_volume: bool = True) -> Frame:
         """One relaxation of :meth:`separate_skin` around ``offenders`` (K,), ``hold`` (H,)
         kept still, its repair and the smoothing pass over the nodes it frees (parting a fold
         squeezes the elements there: female_small's small sitting, 1.51 % below 0.2 before,
-        1.69 % after the repair)."""
+        1.69 % after the repair); where that leaves the round's bounds, :meth:`restore_fold`
+        (its volume restoration only with ``restore_volume``)."""
         s, model, x = self.settings, self.model, frame.nodes_mm
         tree = cKDTree(x)
 
@@ -500,17 +502,87 @@ class Gate:
         repaired = self.repaired_or_undone(frame, relaxed, bones, "skin contact")
         still = ~free  # the smoothing pass over the zone only
         still[hold] = True
-        return self.moved(
-            repaired,
-            improve_frame(
-                model.with_nodes(repaired.nodes_mm),
-                self.parts,
-                self.edges_mm_,
-                self.interfaces_,
-                hold=np.flatnonzero(still),
-                settings=replace(s, improve_sweeps=s.skin_contact_sweeps),
-            ),
+        parted = self._smoothed(repaired, np.flatnonzero(still))
+        if s.skin_contact_fold_rounds and not self._within_targets(parted, frame):
+            return self.restore_fold(parted, offenders, hold, contact, restore_volume)
+        return parted
+
+    def _smoothed(self, frame: Frame, hold: np.ndarray) -> Frame:
+        """``frame`` after the skin contact's smoothing pass (``skin_contact_sweeps``), ``hold``
+        (H,) kept still."""
+        moved = improve_frame(
+            self.model.with_nodes(frame.nodes_mm),
+            self.parts,
+            self.edges_mm_,
+            self.interfaces_,
+            hold=hold,
+            settings=replace(self.settings, improve_sweeps=self.settings.skin_contact_sweeps),
         )
+        return self.moved(frame, moved)
+
+    def restore_fold(
+        self,
+        parted: Frame,
+        offenders: np.ndarray,
+        hold: np.ndarray,
+        contact: SkinContact,
+        restore_volume: bool = True,
+    ) -> Frame:
+        """A parted fold's volume and shapes given back (:meth:`_separated`, where the parting
+        left the share below 0.2 or the soft volume past the round's bounds): the skin within
+        ``skin_contact_fold_mm`` of the ``offenders`` (K,) (the fold's) holds still while the
+        soft-tissue volume is restored (:class:`VolumeRestorer`: it goes back elsewhere than
+        into the fold), then, ``skin_contact_fold_rounds`` times, the optimization step (bones
+        as obstacles, the fold's skin kept on its side of its contact planes,
+        :meth:`SkinContact.planes` where it is then) and the volume restoration again; last the
+        smoothing pass (:func:`improve_frame`, the finishing pass's sweeps) with the fold's skin
+        held. ``hold`` (H,) stays still throughout; without ``restore_volume`` the
+        optimization and the smoothing alone."""
+        s, model = self.settings, self.model
+        frame = parted
+        for round_ in range(s.skin_contact_fold_rounds + 1):
+            if round_:
+                fold = self._fold_skin(frame, offenders)
+                normals, offsets = contact.planes(frame.nodes_mm, fold)
+                facing = np.any(normals != 0.0, axis=1)
+                moved = optimize_frame(
+                    model.with_nodes(frame.nodes_mm),
+                    model.nodes_mm,
+                    self.edges_mm_,
+                    ~self.relaxation_free_,
+                    self.optimize_target_,
+                    sj=frame.scaled_jacobians,
+                    obstacles=self.obstacles(frame),
+                    hold=hold,
+                    settings=s,
+                    planes=Planes(fold[facing], normals[facing], offsets[facing]),
+                )
+                frame = self.moved(frame, moved)
+            if restore_volume:
+                held = np.union1d(hold, self._fold_skin(frame, offenders))
+                restored = self.volume_restorer_.restore(frame.nodes_mm, frame.scaled_jacobians, held)
+                frame = self.moved(frame, restored.nodes_mm)
+        held = np.union1d(hold, self._fold_skin(frame, offenders))
+        smoothed = improve_frame(
+            model.with_nodes(frame.nodes_mm), self.parts, self.edges_mm_, self.interfaces_, hold=held, settings=s
+        )
+        done = self.moved(frame, smoothed)
+        log.info(
+            "skin contact: the parted fold's share below 0.2 %.2f -> %.2f %%, soft volume %+.2f -> %+.2f %%",
+            100 * self.poor_and_volume(parted)[0],
+            100 * self.poor_and_volume(done)[0],
+            100 * self.assessor.soft_volume_change(parted.shapes),
+            100 * self.assessor.soft_volume_change(done.shapes),
+        )
+        return done
+
+    def _fold_skin(self, frame: Frame, offenders: np.ndarray) -> np.ndarray:
+        """(F,) sorted: the skin nodes within ``skin_contact_fold_mm`` of the ``offenders`` at
+        ``frame``'s positions."""
+        x = frame.nodes_mm
+        near = cKDTree(x).query_ball_point(x[offenders], self.settings.skin_contact_fold_mm)
+        found = np.unique(np.concatenate(near).astype(np.int64)) if len(near) else np.zeros(0, np.int64)
+        return found[self.model.on_boundary[found]]
 
     def touch_up(self, frame: Frame) -> Frame:
         """``frame`` after the finishing pass's :meth:`optimize` and :meth:`smooth` without its

@@ -205,7 +205,7 @@ class Repositioner:
                 lap.seconds.update(finished.step_seconds)
                 lap.restart()
                 finishing = "full"
-        ended = self._contact_and_needles(frame, skin_contact, lap)
+        ended = self._contact_and_needles(frame, skin_contact, lap, restore_volume)
         left = self.gate.needles(ended) if carried is not None else np.zeros(0, np.int64)
         if left.size:
             # the correction does not follow a joint flexing on (the running's swing knee): a
@@ -213,7 +213,7 @@ class Repositioner:
             touched = self.gate.touch_up(carried)
             lap("touch_up")
             if self.gate.meets_targets(touched, warm_start.correction.finished):
-                retried = self._contact_and_needles(touched, skin_contact, lap)
+                retried = self._contact_and_needles(touched, skin_contact, lap, restore_volume)
                 if self.gate.needles(retried).size < left.size:
                     log.info("%s: needles left by the carried correction: optimized and smoothed", name or "frame")
                     ended = retried
@@ -250,12 +250,13 @@ class Repositioner:
             correction,
         )
 
-    def _contact_and_needles(self, frame: Frame, skin_contact: bool, lap: Laps) -> Frame:
-        """``frame`` after the skin contact (if ``skin_contact``: :meth:`Gate.separate_skin`) and
-        the needle lift (:meth:`Gate.lift_needles`; the skin uncrossed again where the lift moved
-        skin nodes), with its overlap counted (:meth:`Gate.counted`)."""
+    def _contact_and_needles(self, frame: Frame, skin_contact: bool, lap: Laps, restore_volume: bool = True) -> Frame:
+        """``frame`` after the skin contact (if ``skin_contact``: :meth:`Gate.separate_skin`, a
+        parted fold's volume restored with ``restore_volume``) and the needle lift
+        (:meth:`Gate.lift_needles`; the skin uncrossed again where the lift moved skin nodes),
+        with its overlap counted (:meth:`Gate.counted`)."""
         if skin_contact:
-            frame = self.gate.separate_skin(frame).frame
+            frame = self.gate.separate_skin(frame, restore_volume).frame
             lap("skin")
         lifted = self.gate.lift_needles(frame).frame
         lap("needles")

@@ -16,7 +16,7 @@ import numpy as np
 
 from ..anatomy.parts import Parts
 from ..mesh.cascade import Positions, Stage, run_cascade
-from ..mesh.contact import Obstacles
+from ..mesh.contact import Obstacles, Planes
 from ..mesh.model import FEModel
 from ..mesh.quality import scaled_jacobians
 from ..mesh.smoothing import improve_quality, interface_normals
@@ -135,13 +135,15 @@ def optimize_frame(
     obstacles: Obstacles | None = None,
     hold: np.ndarray | None = None,
     settings: GateSettings = DEFAULT_SETTINGS,
+    planes: Planes | None = None,
 ) -> np.ndarray:
     """(N, 3) positions of a frame after the optimization step: the simultaneous untangling and
     smoothing solver (:func:`iavca.mesh.untangling.untangle_region`, the rest shapes ``rest_mm``
     (N, 3) as targets) over the elements below their ``target`` (M,) and ``optimize_rings``
     rings, the nodes not ``fixed`` (N,) bool nor in ``hold`` (K,) moving within
     ``optimize_edges`` of their mean edge length ``edges_mm`` (N,), kept out of the
-    ``obstacles`` if given; ``optimize_iterations`` iterations keeping ``optimize_memory``
+    ``obstacles`` if given and on the outer side of ``planes`` if given; ``optimize_iterations``
+    iterations keeping ``optimize_memory``
     corrections, delta ``optimize_delta``. ``sj``
     (M,): the frame's scaled Jacobians, if known. Positions that invert an element are left out
     (:func:`without_new_inversions`)."""
@@ -165,6 +167,7 @@ def optimize_frame(
         edges_mm=edges_mm,
         delta=s.optimize_delta,
         memory=s.optimize_memory,
+        planes=planes,
     )
     log.info(
         "optimization pass: %d free nodes; elements below their aim %d -> %d",

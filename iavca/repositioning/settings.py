@@ -110,6 +110,17 @@ class GateSettings:
     #: the smoothing pass over each relaxation's zone: sweeps (profiled on the standard
     #: running's frames: 0.23 s a relaxation with 10, 0.27 s with the finishing pass's 30)
     skin_contact_sweeps: int = 10
+    #: where a relaxation parts a fold but leaves the share below 0.2 or the soft volume past
+    #: what a round may (the parted tissue is squeezed: male_average's small squat lost 7.3 %
+    #: of its soft volume), this many alternations of the volume restoration and the
+    #: optimization follow, then the zone's smoothing (:meth:`Gate.restore_fold`; that squat:
+    #: 1 left share 2.16 % and volume 0.70 %, 2 2.10 % and 0.03 %, 3 1.99 % and 0.53 %, the
+    #: round's bound 2.09 % and 3 %) ...
+    skin_contact_fold_rounds: int = 3
+    #: ... the skin within this distance (mm) of the overlapping nodes holding still in the
+    #: volume restoration and the smoothing (the volume goes back elsewhere than into the fold)
+    #: and keeping its contact planes in the optimization
+    skin_contact_fold_mm: float = 30.0
     #: a frame with more skin nodes overlapping than the relaxation holds contacts
     #: (``relaxation.MAX_CONTACTS``) is not relaxed for them (a deep squat's 5,455: the relaxation
     #: left 4,459 and pushed 637 soft nodes into bone in 85 s), and one with more skin triangle
