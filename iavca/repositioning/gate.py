@@ -539,10 +539,14 @@ class Gate:
         held. ``hold`` (H,) stays still throughout; without ``restore_volume`` the
         optimization and the smoothing alone."""
         s, model = self.settings, self.model
+        x = parted.nodes_mm
+        near = cKDTree(x).query_ball_point(x[offenders], s.skin_contact_fold_mm)
+        fold = np.unique(np.concatenate(near).astype(np.int64)) if len(near) else np.zeros(0, np.int64)
+        fold = fold[model.on_boundary[fold]]  # the fold's skin, where the parting left it
+        held = np.union1d(hold, fold)
         frame = parted
         for round_ in range(s.skin_contact_fold_rounds + 1):
             if round_:
-                fold = self._fold_skin(frame, offenders)
                 normals, offsets = contact.planes(frame.nodes_mm, fold)
                 facing = np.any(normals != 0.0, axis=1)
                 moved = optimize_frame(
@@ -559,10 +563,8 @@ class Gate:
                 )
                 frame = self.moved(frame, moved)
             if restore_volume:
-                held = np.union1d(hold, self._fold_skin(frame, offenders))
                 restored = self.volume_restorer_.restore(frame.nodes_mm, frame.scaled_jacobians, held)
                 frame = self.moved(frame, restored.nodes_mm)
-        held = np.union1d(hold, self._fold_skin(frame, offenders))
         smoothed = improve_frame(
             model.with_nodes(frame.nodes_mm), self.parts, self.edges_mm_, self.interfaces_, hold=held, settings=s
         )
@@ -575,14 +577,6 @@ class Gate:
             100 * self.assessor.soft_volume_change(done.shapes),
         )
         return done
-
-    def _fold_skin(self, frame: Frame, offenders: np.ndarray) -> np.ndarray:
-        """(F,) sorted: the skin nodes within ``skin_contact_fold_mm`` of the ``offenders`` at
-        ``frame``'s positions."""
-        x = frame.nodes_mm
-        near = cKDTree(x).query_ball_point(x[offenders], self.settings.skin_contact_fold_mm)
-        found = np.unique(np.concatenate(near).astype(np.int64)) if len(near) else np.zeros(0, np.int64)
-        return found[self.model.on_boundary[found]]
 
     def touch_up(self, frame: Frame) -> Frame:
         """``frame`` after the finishing pass's :meth:`optimize` and :meth:`smooth` without its
