@@ -82,6 +82,21 @@ def test_the_relaxation_keeps_free_nodes_out_of_an_obstacle_sliding_on_it():
     assert scaled_jacobians(relaxed, model.tets).min() > 0
 
 
+def test_the_relaxation_holds_at_most_the_contacts_it_is_given():
+    """The floor test's block with room for 4 contacts: the nodes beyond them are left where
+    the relaxation puts them (some below the floor), as the pipeline's check then finds them."""
+    model = make_model(5, jitter=0.1)
+    free = interior_free(model)
+    relaxer = InteriorRelaxer.fit(model, free)
+    moved = model.nodes_mm - [0.0, 0.0, 15.0]
+    floor = plane_obstacle(2, 0.0, model.n_nodes)
+    held_all = relaxer.relax(moved, iterations=20, obstacles=floor)
+    few = relaxer.relax(moved, iterations=20, obstacles=floor, max_contacts=4)
+    assert held_all[free, 2].min() >= 0.5 - 1e-9
+    kept_out = np.flatnonzero(np.isclose(few[free, 2], 0.5, atol=1e-6))
+    assert 1 <= kept_out.size <= 4 and (few[free, 2] < 0.0).any()
+
+
 def test_an_obstacle_nothing_touches_changes_nothing():
     model = make_model(5, jitter=0.1)
     relaxer = InteriorRelaxer.fit(model, interior_free(model))

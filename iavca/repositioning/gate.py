@@ -47,7 +47,7 @@ from ..mesh.smoothing import mean_edge_lengths
 from ..mesh.topology import present
 from .frame import Frame, Laps, StepResult
 from .pose_quality import RIGID_TOL_MM, PoseAssessor
-from .relaxation import InteriorRelaxer
+from .relaxation import MAX_CONTACTS, InteriorRelaxer
 from .repair import improve_frame, optimize_frame, repair_frame, repair_thresholds, smoothing_interfaces
 from .settings import GateSettings
 from .targets import quality_targets
@@ -497,7 +497,10 @@ class Gate:
         bones = self.obstacles(frame, np.flatnonzero(free))
         both = SkinAndBones(contact, bones, model.on_boundary)
         relaxed = self.moved(
-            frame, InteriorRelaxer.fit(model, free).relax(x, s.skin_contact_alternations, obstacles=both)
+            frame,
+            InteriorRelaxer.fit(model, free).relax(
+                x, s.skin_contact_alternations, obstacles=both, max_contacts=max(MAX_CONTACTS, s.skin_contact_max_nodes)
+            ),
         )
         repaired = self.repaired_or_undone(frame, relaxed, bones, "skin contact")
         still = ~free  # the smoothing pass over the zone only

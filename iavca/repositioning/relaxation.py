@@ -66,8 +66,8 @@ CONTACT_ROUNDS = 4
 #: Alternations beyond ``iterations`` while new contacts appear (a deep squat's contacts keep
 #: appearing for ten alternations or so).
 CONTACT_EXTRA_ITERATIONS = 5
-#: At most this many contacts (the block of ``K^-1`` they keep is C x C); nodes beyond are left
-#: to the pipeline's check.
+#: At most this many contacts unless told (the block of ``K^-1`` they keep is C x C); nodes
+#: beyond are left to the pipeline's check.
 MAX_CONTACTS = 1000
 #: Rounds of the primal-dual active set deciding which contacts a solve holds on their planes.
 ACTIVE_SET_ROUNDS = 10
@@ -111,19 +111,24 @@ class InteriorRelaxer:
         return cls(tets, grads, volumes, moving, staying, factor, rows[:, staying].tocsr(), scatter)
 
     def relax(
-        self, nodes_mm: np.ndarray, iterations: int = ITERATIONS, obstacles: ContactObstacles | None = None
+        self,
+        nodes_mm: np.ndarray,
+        iterations: int = ITERATIONS,
+        obstacles: ContactObstacles | None = None,
+        max_contacts: int = MAX_CONTACTS,
     ) -> np.ndarray:
         """(N, 3) ``nodes_mm`` with the free nodes moved to lower the as-rigid-as-possible
         energy, ``iterations`` alternations; fixed nodes are returned exactly as given. With
         ``obstacles`` (the posed bones, :mod:`iavca.mesh.contact`, or the skin for itself,
         :mod:`iavca.mesh.selfcontact`) no free node ends inside one that was not there at the
-        start (within ``MAX_CONTACTS``; see the module docstring)."""
+        start (within ``max_contacts``, whose C x C block of ``K^-1`` it keeps; see the module
+        docstring)."""
         x = np.array(nodes_mm, float)
         if not self.free.size:
             return x
         held = self.coupling @ x[self.fixed]
         corner = np.empty(self.grads.shape)
-        contacts = _Contacts(self, obstacles, x) if obstacles is not None else None
+        contacts = _Contacts(self, obstacles, x, max_contacts) if obstacles is not None else None
         k = -1
         for k in range(iterations + (CONTACT_EXTRA_ITERATIONS if contacts is not None else 0)):
             kernels.arap_corner_terms(x, self.tets, self.grads, self.volumes, POLAR_ITERATIONS, corner)
@@ -145,8 +150,8 @@ class _Contacts:
     ``nodes`` (C,) the nodes in contact, ``inverse`` the block of ``K^-1`` at their rows
     (:class:`iavca.mesh.factor.InverseBlock`)."""
 
-    def __init__(self, relaxer: InteriorRelaxer, obstacles: ContactObstacles, start_mm: np.ndarray):
-        self.relaxer, self.obstacles = relaxer, obstacles
+    def __init__(self, relaxer: InteriorRelaxer, obstacles: ContactObstacles, start_mm: np.ndarray, max_contacts: int):
+        self.relaxer, self.obstacles, self.max_contacts = relaxer, obstacles, max_contacts
         self.position = np.full(len(start_mm), -1, np.int64)  # node -> row among the free nodes
         self.position[relaxer.free] = np.arange(relaxer.free.size)
         self.nodes = np.zeros(0, np.int64)
@@ -164,8 +169,8 @@ class _Contacts:
                 break
             inside = self.obstacles.inside(x)
             inside = inside[self.position[inside] >= 0]
-            new = np.setdiff1d(inside, self.nodes)[: max(MAX_CONTACTS - self.nodes.size, 0)]
-            if not inside.size or (not new.size and self.nodes.size >= MAX_CONTACTS):
+            new = np.setdiff1d(inside, self.nodes)[: max(self.max_contacts - self.nodes.size, 0)]
+            if not inside.size or (not new.size and self.nodes.size >= self.max_contacts):
                 break
             if new.size:
                 self.inverse.add(self.position[new])

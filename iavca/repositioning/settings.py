@@ -121,10 +121,13 @@ class GateSettings:
     #: volume restoration and the smoothing (the volume goes back elsewhere than into the fold)
     #: and keeping its contact planes in the optimization
     skin_contact_fold_mm: float = 30.0
-    #: a frame with more skin nodes overlapping than the relaxation holds contacts
-    #: (``relaxation.MAX_CONTACTS``) is not relaxed for them (a deep squat's 5,455: the relaxation
-    #: left 4,459 and pushed 637 soft nodes into bone in 85 s), and one with more skin triangle
-    #: pairs crossing than this is not uncrossed (the squat's 1,608: 1,382 left, 121 nodes moved)
+    #: a frame with more skin nodes overlapping than this is not relaxed for them; the skin
+    #: contact's relaxation holds as many contacts (at least ``relaxation.MAX_CONTACTS``; their
+    #: block of K^-1 is dense). Raised to 6,000 the standard sittings and squats are relaxed too,
+    #: at a cost: male_average's sitting 4,082 overlapping -> 54 inside and 105 pairs in 123 s,
+    #: female_small's squat 4,996 -> 1,255 and 492 in 292 s (design note). A frame with more skin
+    #: triangle pairs crossing than ``skin_uncross_max_pairs`` is not uncrossed (the squat's
+    #: 1,608: 1,382 left, 121 nodes moved)
     skin_contact_max_nodes: int = 1000
     skin_uncross_max_pairs: int = 300
     #: up to this many skin nodes overlapping are first uncrossed node by node, and relaxed
