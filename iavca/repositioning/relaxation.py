@@ -198,7 +198,7 @@ class _Contacts:
             if not held.any():
                 return unconstrained
             h = np.flatnonzero(held)
-            multipliers = np.linalg.solve(block[np.ix_(h, h)] * gram[np.ix_(h, h)], gap[h])
+            multipliers = _contact_solve(block[np.ix_(h, h)] * gram[np.ix_(h, h)], gap[h])
             forces = np.zeros_like(normals)
             forces[h] = multipliers[:, None] * normals[h]
             at_contacts = unconstrained[rows] - block @ forces
@@ -212,6 +212,22 @@ class _Contacts:
         pushes = np.zeros_like(unconstrained)
         pushes[rows] = forces
         return unconstrained - self.relaxer.factor.solve(pushes)
+
+
+def _contact_solve(matrix: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """``matrix^-1 rhs`` for the held contacts' (H, H) system: ``K^-1``'s block (positive
+    definite) times the normals' Gram matrix (positive semi-definite, unit diagonal), positive
+    definite by Schur's product theorem. Beyond ``MAX_CONTACTS`` rows (a deep fold's thousands,
+    with ``skin_contact_max_nodes`` raised) by Cholesky, 1.7 times faster than LU at 3,900; LU
+    below, and where rounding leaves it not quite positive definite."""
+    if len(rhs) > MAX_CONTACTS:
+        from scipy.linalg import LinAlgError, cho_factor, cho_solve
+
+        try:
+            return cho_solve(cho_factor(matrix, check_finite=False), rhs, check_finite=False)
+        except LinAlgError:
+            pass
+    return np.linalg.solve(matrix, rhs)
 
 
 def nearest_rotations(f: np.ndarray) -> np.ndarray:

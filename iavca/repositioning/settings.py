@@ -124,7 +124,7 @@ class GateSettings:
     #: a frame with more skin nodes overlapping than this is not relaxed for them; the skin
     #: contact's relaxation holds as many contacts (at least ``relaxation.MAX_CONTACTS``; their
     #: block of K^-1 is dense). Raised to 6,000 the standard sittings and squats are relaxed too,
-    #: at a cost: male_average's sitting 4,082 overlapping -> 47 inside and 113 pairs in 104 s,
+    #: at a cost: male_average's sitting 4,082 overlapping -> 17 inside and 57 pairs in 93 s,
     #: female_small's squat 4,996 -> 1,212 and 480 in 284 s (design note). A frame with more skin
     #: triangle pairs crossing than ``skin_uncross_max_pairs`` is not uncrossed (the squat's
     #: 1,608: 1,382 left, 121 nodes moved)
