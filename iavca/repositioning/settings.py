@@ -125,7 +125,7 @@ class GateSettings:
     #: contact's relaxation holds as many contacts (at least ``relaxation.MAX_CONTACTS``; their
     #: block of K^-1 is dense). Raised to 6,000 the standard sittings and squats are relaxed too,
     #: at a cost: male_average's sitting 4,082 overlapping -> 17 inside and 57 pairs in 93 s,
-    #: female_small's squat 4,996 -> 1,212 and 480 in 284 s (design note). A frame with more skin
+    #: female_small's squat 4,990 -> 1,022 and 450 in ~6 min (design note). A frame with more skin
     #: triangle pairs crossing than ``skin_uncross_max_pairs`` is not uncrossed (the squat's
     #: 1,608: 1,382 left, 121 nodes moved)
     skin_contact_max_nodes: int = 1000
