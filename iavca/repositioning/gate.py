@@ -505,23 +505,10 @@ class Gate:
         repaired = self.repaired_or_undone(frame, relaxed, bones, "skin contact")
         still = ~free  # the smoothing pass over the zone only
         still[hold] = True
-        parted = self._smoothed(repaired, np.flatnonzero(still))
+        parted = self.moved(repaired, self._smoothing(repaired, np.flatnonzero(still), s.skin_contact_sweeps))
         if s.skin_contact_fold_rounds and not self._within_targets(parted, frame):
             return self.restore_fold(parted, offenders, hold, contact, restore_volume)
         return parted
-
-    def _smoothed(self, frame: Frame, hold: np.ndarray) -> Frame:
-        """``frame`` after the skin contact's smoothing pass (``skin_contact_sweeps``), ``hold``
-        (H,) kept still."""
-        moved = improve_frame(
-            self.model.with_nodes(frame.nodes_mm),
-            self.parts,
-            self.edges_mm_,
-            self.interfaces_,
-            hold=hold,
-            settings=replace(self.settings, improve_sweeps=self.settings.skin_contact_sweeps),
-        )
-        return self.moved(frame, moved)
 
     def restore_fold(
         self,
@@ -552,26 +539,12 @@ class Gate:
             if round_:
                 normals, offsets = contact.planes(frame.nodes_mm, fold)
                 facing = np.any(normals != 0.0, axis=1)
-                moved = optimize_frame(
-                    model.with_nodes(frame.nodes_mm),
-                    model.nodes_mm,
-                    self.edges_mm_,
-                    ~self.relaxation_free_,
-                    self.optimize_target_,
-                    sj=frame.scaled_jacobians,
-                    obstacles=self.obstacles(frame),
-                    hold=hold,
-                    settings=s,
-                    planes=Planes(fold[facing], normals[facing], offsets[facing]),
-                )
-                frame = self.moved(frame, moved)
+                planes = Planes(fold[facing], normals[facing], offsets[facing])
+                frame = self.moved(frame, self._optimized(frame, hold, self.obstacles(frame), planes))
             if restore_volume:
                 restored = self.volume_restorer_.restore(frame.nodes_mm, frame.scaled_jacobians, held)
                 frame = self.moved(frame, restored.nodes_mm)
-        smoothed = improve_frame(
-            model.with_nodes(frame.nodes_mm), self.parts, self.edges_mm_, self.interfaces_, hold=held, settings=s
-        )
-        done = self.moved(frame, smoothed)
+        done = self.moved(frame, self._smoothing(frame, held))
         log.info(
             "skin contact: the parted fold's share below 0.2 %.2f -> %.2f %%, soft volume %+.2f -> %+.2f %%",
             100 * self.poor_and_volume(parted)[0],
@@ -593,22 +566,30 @@ class Gate:
         solver (:func:`optimize_frame`), only the nodes the relaxation frees moving, the bones
         as obstacles (:meth:`holding_pushed`)."""
         obstacles = self.obstacles(frame)  # every run starts from ``frame``
-        posed = self.model.with_nodes(frame.nodes_mm)
 
         def optimize(hold: np.ndarray) -> tuple[np.ndarray, tuple]:
-            return optimize_frame(
-                posed,
-                self.model.nodes_mm,
-                self.edges_mm_,
-                ~self.relaxation_free_,
-                self.optimize_target_,
-                sj=frame.scaled_jacobians,
-                obstacles=obstacles,
-                hold=hold,
-                settings=self.settings,
-            ), ()
+            return self._optimized(frame, hold, obstacles), ()
 
         return self.holding_pushed(optimize, frame, "the optimization pass")
+
+    def _optimized(
+        self, frame: Frame, hold: np.ndarray, obstacles: Obstacles, planes: Planes | None = None
+    ) -> np.ndarray:
+        """(N, 3) ``frame``'s positions after the optimization step (:func:`optimize_frame`:
+        the elements below their aim, only the nodes the relaxation frees moving, ``hold`` (H,)
+        still, out of the ``obstacles`` and on the outer side of ``planes`` if given)."""
+        return optimize_frame(
+            self.model.with_nodes(frame.nodes_mm),
+            self.model.nodes_mm,
+            self.edges_mm_,
+            ~self.relaxation_free_,
+            self.optimize_target_,
+            sj=frame.scaled_jacobians,
+            obstacles=obstacles,
+            hold=hold,
+            settings=self.settings,
+            planes=planes,
+        )
 
     def restore_volume(self, frame: Frame) -> StepResult:
         """The soft-tissue volume restored (:class:`VolumeRestorer`; :meth:`holding_pushed`);
@@ -622,14 +603,19 @@ class Gate:
 
     def smooth(self, frame: Frame) -> StepResult:
         """The smoothing pass (:func:`improve_frame`; :meth:`holding_pushed`)."""
-        posed = self.model.with_nodes(frame.nodes_mm)
 
         def smooth(hold: np.ndarray) -> tuple[np.ndarray, tuple]:
-            return improve_frame(
-                posed, self.parts, self.edges_mm_, self.interfaces_, hold=hold, settings=self.settings
-            ), ()
+            return self._smoothing(frame, hold), ()
 
         return self.holding_pushed(smooth, frame, "the smoothing pass")
+
+    def _smoothing(self, frame: Frame, hold: np.ndarray, sweeps: int | None = None) -> np.ndarray:
+        """(N, 3) ``frame``'s positions after the smoothing pass (:func:`improve_frame`),
+        ``hold`` (H,) still, ``sweeps`` sweeps (default the settings' ``improve_sweeps``)."""
+        s = self.settings if sweeps is None else replace(self.settings, improve_sweeps=sweeps)
+        return improve_frame(
+            self.model.with_nodes(frame.nodes_mm), self.parts, self.edges_mm_, self.interfaces_, hold=hold, settings=s
+        )
 
     def lift_needles(self, frame: Frame) -> StepResult:
         """When an element the pose changed is below ``needle_altitude_mm`` or

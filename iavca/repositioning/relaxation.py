@@ -46,6 +46,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.linalg import LinAlgError, cho_factor, cho_solve
 
 from ..anatomy.weights import assemble_stiffness, barycentric_gradients
 from ..mesh import kernels
@@ -221,8 +222,6 @@ def _contact_solve(matrix: np.ndarray, rhs: np.ndarray) -> np.ndarray:
     with ``skin_contact_max_nodes`` raised) by Cholesky, 1.7 times faster than LU at 3,900; LU
     below, and where rounding leaves it not quite positive definite."""
     if len(rhs) > MAX_CONTACTS:
-        from scipy.linalg import LinAlgError, cho_factor, cho_solve
-
         try:
             return cho_solve(cho_factor(matrix, check_finite=False), rhs, check_finite=False)
         except LinAlgError:
